@@ -53,8 +53,17 @@ class DenoiseConfig:
 
 @dataclass
 class CSFConfig:
-    """Cloth Simulation Filter ground segmentation (official settings, paper resolution)."""
+    """Cloth ground segmentation (CSF's settings, paper resolution).
 
+    ``method='grid'`` (default): the cloth settled as whole-array operations on the grid of
+    lowest points (preprocessing/cloth.py, a few ms); ``grid_lift`` is how far it may rise
+    per node spacing squared (stiffness: smaller spans trunks and shrubs more stiffly).
+    ``method='library'``: the CSF library's own simulation (the paper's; ~250 ms), kept as
+    the reference; ``candidates`` and ``threads`` apply to it only.
+    """
+
+    method: Literal['grid', 'library'] = 'grid'
+    grid_lift: float = 0.005
     cloth_resolution: float = 0.3
     rigidness: int = 3
     time_step: float = 0.65
@@ -68,6 +77,13 @@ class CSFConfig:
     threads: int = 1
 
     def __post_init__(self) -> None:
+        _check(
+            self.method in ('grid', 'library'),
+            f"csf.method must be 'grid' or 'library', got {self.method!r}",
+        )
+        _check(
+            0 < self.grid_lift <= 1.0, f'csf.grid_lift must be in (0, 1] m, got {self.grid_lift!r}'
+        )
         _check(self.threads >= 1, f'csf.threads must be >= 1, got {self.threads!r}')
         _check(
             0.05 <= self.cloth_resolution <= 10.0,

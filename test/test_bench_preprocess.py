@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from forestlpr_ros.bench.clouds import forest_like_cloud, forest_scene
 from forestlpr_ros.cli.main import main
@@ -34,12 +35,18 @@ def test_bench_preprocess_prints_medians_as_json(capsys):
     stages = result['stages_ms']
     assert {'validate', 'crop', 'denoise', 'csf', 'classify', 'height', 'band'} <= set(stages)
     assert result['total_ms'] >= max(stages.values()) > 0
-    assert (
-        result['csf_full_ms'] > 0 and result['ground_full_ms'] > 0 and result['ground_speedup'] > 0
+    assert result['csf_reference_ms'] > 0 and result['ground_speedup'] > 0
+    assert result['ratio_to_csf_reference'] == pytest.approx(
+        result['total_ms'] / result['csf_reference_ms'], rel=0.01
     )
+    for method in ('ours', 'reference'):
+        error = result['ground_error_m'][method]
+        assert 0 < error['median'] <= error['p90'] < 1.0
+    assert 0.8 < result['bev_cosine_to_reference'] <= 1.0
     assert result['counts']['band'] > 10_000
     assert main(args[:-2] + ['--reference-runs', '0']) == 0
     text = capsys.readouterr().out
+    assert 'ground error' not in text
     assert 'median of 2 runs' in text and 'csf' in text and 'total' in text
 
 

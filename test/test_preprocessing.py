@@ -55,10 +55,10 @@ def forest():
 
 @pytest.fixture(scope='module')
 def forest_ground(forest):
-    """(denoised points, ground segmentation) of the forest scene, default configuration."""
+    """(denoised points, library CSF on the lowest points per cell) of the forest scene."""
     config = PreprocessConfig()
     points = forest.points[outlier_mask(forest.points, config.denoise)]
-    return points, segment_ground(points, config.csf)
+    return points, segment_ground(points, CSFConfig(method='library'))
 
 
 @pytest.mark.parametrize('method', ['terrain', 'exact'])
@@ -127,7 +127,7 @@ def test_ground_elevation_radius_grows_and_gives_up_at_radius_max():
 
 def test_lowest_candidates_agree_with_csf_on_all_points(forest, forest_ground):
     points, lowest = forest_ground
-    full = segment_ground(points, CSFConfig(candidates='all'))
+    full = segment_ground(points, CSFConfig(method='library', candidates='all'))
     assert lowest.num_candidates < len(points) / 4
     assert lowest.cloth.heights.shape == full.cloth.heights.shape
     assert (lowest.cloth.x0, lowest.cloth.y0) == (full.cloth.x0, full.cloth.y0)
@@ -149,7 +149,7 @@ def test_own_classification_is_csfs(forest):
     import CSF
 
     points = forest.points[:20_000].astype(np.float64)
-    config = CSFConfig(candidates='all')
+    config = CSFConfig(method='library', candidates='all')
     ours = segment_ground(points, config).mask
     csf = CSF.CSF()
     csf.params.cloth_resolution = config.cloth_resolution
@@ -278,7 +278,12 @@ def _posts_far_from_ground():
         (np.array([['a', 'b', 'c']] * 200), {}, 'real numbers'),
         (np.concatenate([_ground_only(), [[0, 0, 1e6]]]), {}, 'absurd extent'),
         (_ground_only() + [100, 0, 0], {}, 'within crop_radius'),
-        (_ground_only(), {'csf': CSFConfig(class_threshold=1e-9)}, 'no ground found'),
+        (
+            _ground_only(),
+            {'csf': CSFConfig(method='library', class_threshold=1e-9)},
+            'no ground found',
+        ),
+        (_ground_only(), {'min_ground_points': 10**6}, 'no ground found'),
         (_canopy_over_ground(), {}, 'no points between h_min=1.0 m and h_max=6.0 m'),
         (_ground_only(), {}, 'no points between'),
         (_posts_far_from_ground(), {}, 'no ground within radius_max=10.0 m'),
@@ -293,6 +298,7 @@ def _posts_far_from_ground():
         'absurd-extent',
         'nothing-within-crop',
         'no-ground',
+        'too-little-ground',
         'all-above-6m',
         'only-ground',
         'no-ground-within-rmax',

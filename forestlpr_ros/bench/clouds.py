@@ -107,18 +107,20 @@ def forest_scene(
     range_scale: float = 3.6,
     tree_density: float = 0.035,
     outlier_fraction: float = 0.001,
+    terrain: Terrain | None = None,
 ) -> ForestScene:
     """Build a forest-like submap of exactly ``num_points`` points (see the module docstring).
 
     All points lie in the square |x|, |y| <= ``half_size`` (60 m across by default).
 
+    ``terrain``: any object with ``height(x, y)`` (default: :func:`random_terrain`).
     ``range_scale`` is the gamma(2) scale of the horizontal range in metres (3.6 gives a
     median of ~6 m as in the real submap); ``tree_density`` is trunks per square metre.
     """
     if num_points < 100:
         raise ValueError(f'num_points must be >= 100, got {num_points!r}')
     rng = np.random.default_rng(seed)
-    terrain = random_terrain(rng, sensor_height)
+    terrain = random_terrain(rng, sensor_height) if terrain is None else terrain
     # A few per cent more than asked: blobs near the edge poke out of the square and go.
     counts = _split(
         int(num_points * 1.04) + 64,

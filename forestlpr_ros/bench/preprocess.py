@@ -1,12 +1,17 @@
-"""Time preprocessing (denoise, CSF ground, height, band) on a forest-like submap.
+"""Time preprocessing (denoise, ground, height, band) on a forest-like submap, against CSF.
 
 A generated forest-like cloud (forestlpr_ros.bench.clouds: 60 m across, z from about -2 m
-to 20 m, most points near the sensor) goes through ``Preprocessor.run`` ``--runs`` times after
-one warm-up run; the result holds the median per stage and of the total (milliseconds, wall
-clock, file reading excluded as there is no file). The reference measured in the same run:
-CSF on all points of the denoised cloud (``csf_full_ms``, the paper's way), next to the CSF
-call on the ground candidates (``stages_ms.csf``), and ``ground_full_ms``, the whole ground
-stage that way, next to ours (``ground_ms`` = ground_candidates + csf + classify).
+to 20 m, most points near the sensor, true terrain known) goes through ``Preprocessor.run``
+``--runs`` times after one warm-up run; the result holds the median per stage and of the
+total (milliseconds, wall clock). Measured in the same run, the reference: the CSF library
+itself (its own filtering, the paper's settings, one thread) on all points of the same
+cloud, ``csf_reference_ms``; ``ratio_to_csf_reference`` = ``total_ms / csf_reference_ms``.
+
+Quality: ``ground_error_m`` is the absolute error of the ground elevation the height
+normalisation used (z - h) at the band's points against the true terrain, for this
+pipeline (``ours``) and for the same normalisation on the reference's ground
+(``reference``); ``bev_cosine_to_reference`` is the mean cosine of the BEV density slices to
+those of the whole pipeline run with the library cloth on every point.
 """
 
 from __future__ import annotations
@@ -30,22 +35,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         '--reference-runs',
         type=int,
         default=3,
-        help='runs of the CSF-on-all-points reference (0 skips it)',
+        help='runs of the CSF-library reference (0 skips it and the quality figures)',
     )
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    import numpy as np
-
-    from forestlpr_ros.bench.clouds import forest_like_cloud
+    from forestlpr_ros.bench.clouds import forest_scene
     from forestlpr_ros.cli.common import config_from_args
     from forestlpr_ros.preprocessing import Preprocessor
-    from forestlpr_ros.preprocessing.denoise import outlier_mask
-    from forestlpr_ros.preprocessing.ground import segment_ground
 
     full_config = config_from_args(args)
     config = full_config.preprocess
-    points = forest_like_cloud(args.points, args.seed)
+    scene = forest_scene(args.points, args.seed)
+    points = scene.points
     preprocessor = Preprocessor(config)
     result = preprocessor.run(points)  # warm-up: imports, first-touch allocations
     timings: list[dict[str, float]] = []
@@ -57,23 +59,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         timings.append(result.timings_ms)
     stages = {name: statistics.median(t[name] for t in timings) for name in timings[0]}
     total = stages.pop('total')
-
-    reference: dict[str, float] | None = None
-    if args.reference_runs > 0:
-        # The cloud the ground stage saw (cropped, denoised), segmented the paper's way: CSF
-        # on all of its points, then the same classification.
-        x = points[:, 0].astype(np.float64)
-        y = points[:, 1].astype(np.float64)
-        cropped = points[x * x + y * y <= config.crop_radius**2]
-        denoised = cropped[outlier_mask(cropped, config.denoise)]
-        every_point = dataclasses.replace(config.csf, candidates='all')
-        samples = [
-            segment_ground(denoised, every_point).timings_ms for _ in range(args.reference_runs)
-        ]
-        reference = {
-            'csf': statistics.median(t['csf'] for t in samples),
-            'ground': statistics.median(sum(t.values()) for t in samples),
-        }
     ground_ms = sum(stages[name] for name in ('ground_candidates', 'csf', 'classify'))
 
     out: dict[str, Any] = {
@@ -85,14 +70,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         # Fastest run: what a quiet machine gives when other work shares the cores.
         'total_min_ms': round(min(t['total'] for t in timings), 2),
         'stages_min_ms': {name: round(min(t[name] for t in timings), 2) for name in stages},
-        'csf_full_ms': None if reference is None else round(reference['csf'], 2),
         'ground_ms': round(ground_ms, 2),
-        'ground_full_ms': None if reference is None else round(reference['ground'], 2),
-        'ground_speedup': None if reference is None else round(reference['ground'] / ground_ms, 2),
+        'csf_reference_ms': None,
+        'ratio_to_csf_reference': None,
+        'ground_speedup': None,
+        'ground_error_m': None,
+        'bev_cosine_to_reference': None,
         'counts': result.counts,
         'cpu_count': os.cpu_count(),
         'load_average_1m': round(os.getloadavg()[0], 2) if hasattr(os, 'getloadavg') else None,
         'config': {
+            'ground': config.csf.method,
             'cloth_resolution': config.csf.cloth_resolution,
             'csf_candidates': config.csf.candidates,
             'csf_threads': config.csf.threads,
@@ -100,7 +88,68 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             'height': config.height.method,
         },
     }
+    if args.reference_runs > 0:
+        out.update(_reference(scene, result, full_config, args.reference_runs, total, ground_ms))
     return out
+
+
+def _reference(scene, result, config, runs: int, total_ms: float, ground_ms: float) -> dict:
+    """The CSF-library reference's time, and both grounds' errors against the true terrain."""
+    import numpy as np
+
+    from forestlpr_ros.bev import bev_slices
+    from forestlpr_ros.config import CSFConfig
+    from forestlpr_ros.preprocessing import Preprocessor
+    from forestlpr_ros.preprocessing.ground import library_ground_mask
+    from forestlpr_ros.preprocessing.height import normalise_heights
+
+    paper = dataclasses.replace(CSFConfig(), method='library', candidates='all', threads=1)
+    elapsed = []
+    for _ in range(runs):
+        start = time.perf_counter()
+        mask = library_ground_mask(scene.points, paper)
+        elapsed.append((time.perf_counter() - start) * 1000)
+    reference_ms = statistics.median(elapsed)
+
+    band = result.points
+    truth = scene.terrain.height(band[:, 0], band[:, 1])
+    ours = np.abs(result.band_z - band[:, 2] - truth)
+    raw = np.column_stack([band[:, :2], result.band_z])
+    h, valid = normalise_heights(raw, scene.points[mask], config.preprocess.height)
+    reference = np.abs(result.band_z[valid] - h[valid] - truth[valid])
+
+    library_run = dataclasses.replace(
+        config.preprocess,
+        csf=dataclasses.replace(config.preprocess.csf, method='library', candidates='all'),
+    )
+    slices = bev_slices(band, config.bev)
+    reference_slices = bev_slices(Preprocessor(library_run).run(scene.points).points, config.bev)
+    return {
+        'csf_reference_ms': round(reference_ms, 2),
+        'ratio_to_csf_reference': round(total_ms / reference_ms, 4),
+        'ground_speedup': round(reference_ms / ground_ms, 2),
+        'ground_error_m': {'ours': _spread(ours), 'reference': _spread(reference)},
+        'bev_cosine_to_reference': round(_mean_cosine(slices, reference_slices), 4),
+    }
+
+
+def _spread(errors) -> dict[str, float]:
+    import numpy as np
+
+    return {
+        'median': round(float(np.median(errors)), 4),
+        'p90': round(float(np.percentile(errors, 90)), 4),
+    }
+
+
+def _mean_cosine(a, b) -> float:
+    """Mean over slices of the cosine between two (S, H, W) stacks of density images."""
+    import numpy as np
+
+    a = a.reshape(len(a), -1).astype(np.float64)
+    b = b.reshape(len(b), -1).astype(np.float64)
+    norms = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
+    return float(np.mean(np.sum(a * b, axis=1) / np.maximum(norms, 1e-12)))
 
 
 def format_result(result: dict[str, Any]) -> str:
@@ -110,11 +159,18 @@ def format_result(result: dict[str, Any]) -> str:
     lines.append(
         f'  {"total":<18} {result["total_ms"]:8.1f} ms (cpu {result["total_cpu_ms"]:.0f})'
     )
-    if result['csf_full_ms'] is not None:
+    if result['csf_reference_ms'] is not None:
+        error = result['ground_error_m']
         lines.append(
-            f'  reference, CSF on all {result["counts"]["denoise"]} points: csf '
-            f'{result["csf_full_ms"]:.1f} ms, ground stage {result["ground_full_ms"]:.1f} ms '
-            f'({result["ground_speedup"]:.2f}x ours, {result["ground_ms"]:.1f} ms)'
+            f'  reference, the CSF library on all {result["points"]} points: '
+            f'{result["csf_reference_ms"]:.1f} ms; ours {result["ratio_to_csf_reference"]:.2f}x '
+            'of it'
+        )
+        lines.append(
+            f'  ground error at the band (median / p90): ours {error["ours"]["median"]:.3f} / '
+            f'{error["ours"]["p90"]:.3f} m, reference {error["reference"]["median"]:.3f} / '
+            f'{error["reference"]["p90"]:.3f} m; BEV cosine to the reference\'s '
+            f'{result["bev_cosine_to_reference"]:.4f}'
         )
     counts = result['counts']
     lines.append('  points: ' + ', '.join(f'{name} {value}' for name, value in counts.items()))

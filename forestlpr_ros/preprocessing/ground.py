@@ -298,7 +298,14 @@ def simulate_cloth(points: np.ndarray, config: CSFConfig) -> Cloth:
 
 
 def segment_ground(points: np.ndarray, config: CSFConfig) -> GroundSegmentation:
-    """Ground mask (N,) bool for ``points`` (N,3) float, metres, z up (see module doc)."""
+    """Ground mask (N,) bool for ``points`` (N,3) float, metres, z up (see module doc).
+
+    ``config.method`` chooses the cloth: ``'grid'`` (:mod:`.cloth`) or ``'library'``.
+    Timings: ``ground_candidates`` (the lowest points per node), ``csf`` (the cloth),
+    ``classify`` (every point against it).
+    """
+    if config.method == 'grid':
+        return _segment_with_grid_cloth(np.asarray(points), config)
     xyz = np.asarray(points)
     timings: dict[str, float] = {}
     start = time.perf_counter()
@@ -316,3 +323,71 @@ def segment_ground(points: np.ndarray, config: CSFConfig) -> GroundSegmentation:
     mask = np.abs(z - cloth.height_at(x, y)) < config.class_threshold
     timings['classify'] = (time.perf_counter() - start) * 1000
     return GroundSegmentation(mask, cloth, len(subset), timings)
+
+
+def _segment_with_grid_cloth(xyz: np.ndarray, config: CSFConfig) -> GroundSegmentation:
+    """The grid cloth on CSF's grid; a point is ground by CSF's rule at its nearest node.
+
+    The nearest node instead of CSF's bilinear blend: one gather per point, and at 0.3 m
+    spacing the two differ by at most slope x 0.15 m, far inside the 0.5 m threshold.
+    """
+    from forestlpr_ros.preprocessing.cloth import lowest_raster, settle
+
+    if xyz.ndim != 2 or xyz.shape[1] < 3 or len(xyz) < 3:
+        raise BadPointCloud(f'ground segmentation needs at least 3 points (N,3), got {xyz.shape!r}')
+    timings: dict[str, float] = {}
+    start = time.perf_counter()
+    x = xyz[:, 0]
+    y = xyz[:, 1]
+    z = xyz[:, 2]
+    x_min, x_max = float(x.min()), float(x.max())
+    y_min, y_max = float(y.min()), float(y.max())
+    step = config.cloth_resolution
+    rows, cols = _cloth_shape(x_min, x_max, y_min, y_max, step)
+    if rows * cols > MAX_CLOTH_NODES:
+        raise BadPointCloud(
+            f'cloud too wide for the cloth: a {cols} x {rows} node cloth at '
+            f'cloth_resolution={step!r} m exceeds {MAX_CLOTH_NODES} nodes '
+            '(reduce preprocess.crop_radius)'
+        )
+    x0 = x_min - _BORDER * step
+    y0 = y_min - _BORDER * step
+    lowest, node = lowest_raster(x, y, z, x0, y0, (rows, cols), step)
+    timings['ground_candidates'] = (time.perf_counter() - start) * 1000
+    start = time.perf_counter()
+    heights = settle(lowest, config.grid_lift)
+    timings['csf'] = (time.perf_counter() - start) * 1000
+    start = time.perf_counter()
+    offset = z - heights.ravel()[node]
+    mask = np.abs(offset) < np.float32(config.class_threshold)
+    timings['classify'] = (time.perf_counter() - start) * 1000
+    cloth = Cloth(x0=x0, y0=y0, resolution=step, heights=heights.astype(np.float64))
+    return GroundSegmentation(mask, cloth, int(np.isfinite(lowest).sum()), timings)
+
+
+def library_ground_mask(points: np.ndarray, config: CSFConfig) -> np.ndarray:
+    """Ground mask (N,) bool of the CSF library's own filtering of every point (reference).
+
+    CSF's settings from ``config`` (``method`` and ``candidates`` ignored), one OpenMP
+    thread per ``config.threads``; the library classifies the points itself.
+    """
+    xyz = np.ascontiguousarray(points, dtype=np.float64)
+    if xyz.ndim != 2 or xyz.shape[1] != 3 or len(xyz) < 3 or not np.isfinite(xyz).all():
+        raise BadPointCloud(f'CSF needs at least 3 finite points (N,3), got shape {xyz.shape!r}')
+    import CSF
+
+    csf = CSF.CSF()
+    params = csf.params
+    params.bSloopSmooth = bool(config.slope_smooth)
+    params.cloth_resolution = float(config.cloth_resolution)
+    params.rigidness = int(config.rigidness)
+    params.time_step = float(config.time_step)
+    params.class_threshold = float(config.class_threshold)
+    params.interations = int(config.iterations)
+    ground, off_ground = CSF.VecInt(), CSF.VecInt()
+    with _csf_lock, _openmp_threads.limit(config.threads), silenced_stdout():
+        csf.setPointCloud(xyz)
+        csf.do_filtering(ground, off_ground, exportCloth=False)
+    mask = np.zeros(len(xyz), dtype=bool)
+    mask[np.fromiter(ground, dtype=np.int64, count=len(ground))] = True
+    return mask

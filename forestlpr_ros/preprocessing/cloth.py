@@ -1,0 +1,138 @@
+"""A cloth settled on the lowest points of a grid, as array operations over all nodes at once.
+
+CSF (see :mod:`.ground`) lets a cloth rise from below the cloud until it rests on the
+lowest returns, stiff enough not to climb into trunks and shrubs. The library moves one
+node at a time for hundreds of iterations (~250 ms for a 300k-point forest submap). The
+same idea, written for a grid:
+
+1. **Raster.** The cloth's nodes are CSF's grid (spacing ``r``, node (row j, column i) at
+   (x0 + i r, y0 + j r), two-node border); each node holds the lowest z among the points
+   whose rounded cell index is that node (``inf`` where none).
+2. **Membrane.** The settled cloth C is the fixed point of
+
+       C = min(lowest, mean of the 4 neighbours of C + lift)
+
+   a membrane pressed up against the lowest points with a constant ``lift`` (the gravity of
+   CSF's flipped cloud): it rests on them wherever they are the ground, and spans gaps,
+   trunks and shrubs whose lowest return lies higher than the membrane can bend (``lift``
+   is the height a free node may stand above its neighbours' mean; at the default 5 mm and
+   0.3 m spacing it rises ~2 cm over a 0.9 m trunk and ~0.2 m over a 3 m shrub, and still
+   follows the terrain's bumps closely enough for the 0.5 m classification threshold).
+   Every update is a handful of whole-array operations (Jacobi iterations).
+3. **Coarse to fine.** The fixed point is found on a pyramid: each coarser level holds the
+   lowest value of 2 x 2 nodes (so its membrane lies below the finer obstacle), the
+   coarsest level is solved first, and every finer level starts from the coarser solution,
+   needing only a few iterations (``lift`` scales with the squared spacing so every level
+   models the same membrane). Empty nodes take the coarser level's cloth as their obstacle,
+   so the cloth stays near the ground where there are no points at all (the corners outside
+   the crop circle, shadows behind trunks), as CSF's copying of heights does.
+
+A point is ground when ``|z - C| < class_threshold`` (CSF's rule) with C at the point's node
+(:func:`forestlpr_ros.preprocessing.ground.segment_ground`). Cost for the 200 x 200 nodes
+of a 60 m submap: ~5 ms. What it gives against the library is measured by
+``forestlpr bench preprocess`` (``ground_error_m``) and held by test/test_ground_grid.py.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: Jacobi iterations at the finest level, and at every coarser one (cheap: 1/4 the nodes).
+FINE_ITERATIONS = 48
+COARSE_ITERATIONS = 48
+#: The coarsest level has at most this many nodes along its shorter side.
+COARSEST_SIDE = 6
+#: Iterations stop early at a level once no node moves more than this (metres).
+TOLERANCE = 0.002
+
+
+def lowest_raster(
+    x: np.ndarray, y: np.ndarray, z: np.ndarray, x0: float, y0: float, shape: tuple[int, int],
+    resolution: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Lowest z (rows, cols) float32 per node, ``inf`` where empty, and each point's node (N,).
+
+    A point belongs to the node ``int((x - x0) / r + 0.5)`` (CSF's rasterisation).
+    """
+    rows, cols = shape
+    inverse = 1.0 / resolution
+    col = ((x - x0) * inverse + 0.5).astype(np.intp)
+    row = ((y - y0) * inverse + 0.5).astype(np.intp)
+    np.clip(col, 0, cols - 1, out=col)
+    np.clip(row, 0, rows - 1, out=row)
+    node = row * cols + col
+    lowest = np.full(rows * cols, np.inf, dtype=np.float32)
+    np.minimum.at(lowest, node, z.astype(np.float32, copy=False))
+    return lowest.reshape(rows, cols), node
+
+
+def settle(lowest: np.ndarray, lift: float) -> np.ndarray:
+    """The membrane C (rows, cols) float32 resting on ``lowest`` (``inf`` = empty node)."""
+    pyramid = [np.asarray(lowest, dtype=np.float32)]
+    while min(pyramid[-1].shape) > COARSEST_SIDE:
+        pyramid.append(_min_pool(pyramid[-1]))
+    coarsest = pyramid[-1]
+    finite = np.isfinite(coarsest)
+    if not finite.any():
+        raise ValueError('settle: the raster holds no point')
+    cloth = np.where(finite, coarsest, coarsest[finite].min()).astype(np.float32)
+    levels = len(pyramid)
+    for level in range(levels - 1, -1, -1):
+        obstacle = pyramid[level]
+        if level < levels - 1:
+            cloth = _upsample(cloth, obstacle.shape)
+            obstacle = np.where(np.isfinite(obstacle), obstacle, cloth)
+        else:
+            obstacle = cloth.copy()
+        iterations = FINE_ITERATIONS if level == 0 else COARSE_ITERATIONS
+        cloth = _relax(np.minimum(cloth, obstacle), obstacle, lift * 4.0**level, iterations)
+    return cloth
+
+
+def _min_pool(grid: np.ndarray) -> np.ndarray:
+    rows, cols = grid.shape
+    padded = np.full((rows + rows % 2, cols + cols % 2), np.inf, dtype=np.float32)
+    padded[:rows, :cols] = grid
+    return padded.reshape(padded.shape[0] // 2, 2, padded.shape[1] // 2, 2).min(axis=(1, 3))
+
+
+def _upsample(coarse: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Each coarse node copied to its 2 x 2 finer nodes, cut to ``shape``."""
+    fine = np.repeat(np.repeat(coarse, 2, axis=0), 2, axis=1)
+    return np.ascontiguousarray(fine[: shape[0], : shape[1]])
+
+
+def _relax(cloth: np.ndarray, obstacle: np.ndarray, lift: float, iterations: int) -> np.ndarray:
+    """Jacobi iterations of C = min(obstacle, mean4(C) + lift).
+
+    Beyond the edges the cloth is extended linearly, so that a plane is a fixed point right
+    up to the border (a mirrored edge would be a ridge the membrane could not climb).
+    """
+    rows, cols = cloth.shape
+    if rows < 2 or cols < 2:
+        return cloth
+    padded = np.empty((rows + 2, cols + 2), dtype=np.float32)
+    inner = padded[1:-1, 1:-1]
+    neighbours = np.empty_like(cloth)
+    lift32 = np.float32(lift)
+    quarter = np.float32(0.25)
+    inner[...] = cloth
+    for iteration in range(iterations):
+        np.subtract(2 * padded[1, 1:-1], padded[2, 1:-1], out=padded[0, 1:-1])
+        np.subtract(2 * padded[-2, 1:-1], padded[-3, 1:-1], out=padded[-1, 1:-1])
+        np.subtract(2 * padded[1:-1, 1], padded[1:-1, 2], out=padded[1:-1, 0])
+        np.subtract(2 * padded[1:-1, -2], padded[1:-1, -3], out=padded[1:-1, -1])
+        np.add(padded[:-2, 1:-1], padded[2:, 1:-1], out=neighbours)
+        neighbours += padded[1:-1, :-2]
+        neighbours += padded[1:-1, 2:]
+        neighbours *= quarter
+        neighbours += lift32
+        np.minimum(neighbours, obstacle, out=neighbours)
+        if iteration % 8 == 7:
+            moved = float(np.abs(neighbours - inner).max())
+            inner[...] = neighbours
+            if moved < TOLERANCE:
+                break
+        else:
+            inner[...] = neighbours
+    return inner.copy()
