@@ -89,6 +89,7 @@ def test_grid_cloth_finds_the_true_ground_points():
     library = library_ground_mask(scene.points, CSFConfig(method='library'))
     library_recall = (library & truth).sum() / truth.sum()
     assert recall > 0.97 and recall >= library_recall - 0.01
+
     # Few high points count as ground (the far, sparse edge), no more than the library's.
     def high_fraction(mask):
         found = scene.points[mask]

@@ -169,7 +169,7 @@ def format_result(result: dict[str, Any]) -> str:
         lines.append(
             f'  ground error at the band (median / p90): ours {error["ours"]["median"]:.3f} / '
             f'{error["ours"]["p90"]:.3f} m, reference {error["reference"]["median"]:.3f} / '
-            f'{error["reference"]["p90"]:.3f} m; BEV cosine to the reference\'s '
+            f"{error['reference']['p90']:.3f} m; BEV cosine to the reference's "
             f'{result["bev_cosine_to_reference"]:.4f}'
         )
     counts = result['counts']

@@ -47,7 +47,12 @@ TOLERANCE = 0.002
 
 
 def lowest_raster(
-    x: np.ndarray, y: np.ndarray, z: np.ndarray, x0: float, y0: float, shape: tuple[int, int],
+    x: np.ndarray,
+    y: np.ndarray,
+    z: np.ndarray,
+    x0: float,
+    y0: float,
+    shape: tuple[int, int],
     resolution: float,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Lowest z (rows, cols) float32 per node, ``inf`` where empty, and each point's node (N,).

@@ -334,7 +334,9 @@ def _segment_with_grid_cloth(xyz: np.ndarray, config: CSFConfig) -> GroundSegmen
     from forestlpr_ros.preprocessing.cloth import lowest_raster, settle
 
     if xyz.ndim != 2 or xyz.shape[1] < 3 or len(xyz) < 3:
-        raise BadPointCloud(f'ground segmentation needs at least 3 points (N,3), got {xyz.shape!r}')
+        raise BadPointCloud(
+            f'ground segmentation needs at least 3 points (N,3), got {xyz.shape!r}'
+        )
     timings: dict[str, float] = {}
     start = time.perf_counter()
     x = xyz[:, 0]
