@@ -61,11 +61,33 @@ def test_bf16_path_keeps_the_descriptor():
     assert np.min(np.sum(a * b, axis=1)) >= 0.999
 
 
-def test_auto_precision_follows_the_cpu():
+def test_auto_measures_every_path_and_keeps_the_fastest_accurate_one():
     auto = extractor('auto')
-    assert auto.precision == ('bf16' if native_bf16() else 'fp32')
-    if auto.precision == 'bf16':
-        assert auto.probe_cosine >= 0.999
+    # Every path was built and checked; only the accurate ones were timed.
+    assert set(auto.path_cosines) == {'fp32', 'int8', 'int8_mlp'} | (
+        {'bf16'} if native_bf16() else set()
+    )
+    accurate = {path for path, cosine in auto.path_cosines.items() if cosine >= 0.999}
+    assert set(auto.paths_ms) == accurate and 'fp32' in accurate
+    assert auto.precision == min(auto.paths_ms, key=auto.paths_ms.get)
+    assert auto.paths_ms[auto.precision] <= auto.paths_ms['fp32']
+    assert auto.probe_cosine == auto.path_cosines[auto.precision]
+
+
+@pytest.mark.parametrize('path', ['int8', 'int8_mlp'])
+def test_int8_paths_quantise_only_the_chosen_layers(path):
+    reference = extractor('fp32')
+    fast = extractor(path)
+    assert fast.precision == path and fast.paths_ms == {}
+    quantised = {n for n, m in fast.model.named_modules() if 'quantized' in type(m).__module__}
+    assert quantised and all(
+        '.mlp.' in n or (path == 'int8' and 'attn.qkv' in n) for n in quantised
+    )
+    assert type(fast.model.projection).__module__.startswith('torch.nn.modules')
+    stack = np.stack([synthetic_slices(5, 120, seed=s) for s in range(3)])
+    a, b = reference.describe_batch(stack), fast.describe_batch(stack)
+    np.testing.assert_allclose(np.linalg.norm(b, axis=1), 1.0, rtol=1e-5)
+    assert np.min(np.sum(a * b, axis=1)) >= 0.99
 
 
 def test_bad_inputs_are_rejected():

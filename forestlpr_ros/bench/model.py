@@ -29,7 +29,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--runs', type=int, help='timed runs (default: cpu 20, paper 3)')
     parser.add_argument('--threads', type=int, help='torch threads (default: all cores)')
     parser.add_argument(
-        '--precision', choices=['auto', 'fp32', 'bf16'], default='auto', help='fast-path precision'
+        '--precision',
+        choices=['auto', 'fp32', 'bf16', 'int8', 'int8_mlp'],
+        default='auto',
+        help="inference path; 'auto' measures them all and keeps the fastest accurate one",
     )
     parser.add_argument('--no-rss', action='store_true', help='skip the memory subprocess')
 
@@ -115,7 +118,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     import numpy as np
     import torch
 
-    from forestlpr_ros.model.inference import DescriptorExtractor, synthetic_slices
+    from forestlpr_ros.bench.machine import cpu_model
+    from forestlpr_ros.model.inference import DescriptorExtractor, native_bf16, synthetic_slices
 
     runs = args.runs or DEFAULT_RUNS[args.preset]
     warmup = 3 if args.preset == 'cpu' else 1
@@ -146,6 +150,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         'speedup': round(eager_ms / fast_ms, 2),
         'cosine_to_fp32': round(cosine, 6),
         'precision': extractor.precision,
+        'paths_ms': extractor.paths_ms,
+        'path_cosines': extractor.path_cosines,
+        'native_bf16': native_bf16(),
+        'cpu_capability': torch.backends.cpu.get_cpu_capability(),
+        'cpu_model': cpu_model(),
         'threads': extractor.threads,
         'runs': runs,
         'dim': model.output_dim,
@@ -176,6 +185,9 @@ def format_result(result: dict[str, Any]) -> str:
         f'({result["precision"]}, {result["threads"]} threads, median of {result["runs"]}), '
         f'fp32 eager {result["ms_fp32_eager"]:.1f} ms (x{result["speedup"]:.2f}), '
         f'cosine to fp32 {result["cosine_to_fp32"]:.6f}',
+        '  paths timed at start-up (ms): '
+        + (', '.join(f'{k} {v:.1f}' for k, v in result['paths_ms'].items()) or 'none (fixed)')
+        + f'; CPU {result["cpu_model"]}, native bf16 {result["native_bf16"]}',
         f'  D = {result["dim"]}, {result["slices"]} slices of {result["image_size"]} px, '
         f'patch {result["patch_size"]} ({result["tokens_per_slice"]} tokens), '
         f'{result["params_m"]} M parameters',

@@ -1,42 +1,32 @@
 """Fast CPU descriptor extraction and the rotation check of a descriptor.
 
 :class:`DescriptorExtractor` runs a :class:`ForestLPR` under ``torch.inference_mode`` with
-timm's fused scaled-dot-product attention, one thread per core and, where the CPU computes
-bfloat16 natively (AMX or AVX512-BF16), on a bfloat16 copy of the weights. Measured on the
-2-core development machine (cpu preset, batch 1, 5 slices, 2 threads; medians, machine
-shared with other jobs):
+timm's fused scaled-dot-product attention and one thread per core, on the fastest *correct*
+path of the CPU it runs on, chosen at construction by measurement:
 
-====================================  =========  ==================
-path (cpu preset)                     ms/submap  cosine to fp32
-====================================  =========  ==================
-fp32 eager, ``no_grad``                 53         1
-fp32 eager, ``inference_mode``          49-54      1
-fp32, timm attention not fused          55         1
-fp32 ``jit.trace`` + freeze             46         1
-fp32 ``torch.compile`` (34 s compile)   48         1
-ONNX Runtime 1.32, fp32                 49         1
-ONNX Runtime, dynamic int8              31         0.9997
-torch dynamic int8 Linear               40         0.9996
-bf16 autocast                           28         0.99998
-**bf16 weights (kept)**                 24-27      0.99997
-bf16 ``jit.trace`` + freeze             22         0.99997
-bf16 ``torch.compile``                  637 (?)    0.99998
-bf16 weights, 1 thread instead of 2     37         0.99997
-====================================  =========  ==================
+``fp32``      the model as trained (the peer every other path is checked against);
+``bf16``      a bfloat16 copy of the weights; tried only where oneDNN reports native bf16
+              (AMX or AVX512-BF16): there it is ~2x faster, elsewhere ~2x *slower*;
+``int8``      dynamic int8 quantisation (per-channel weights) of the transformer blocks'
+              MLP and qkv Linear layers, activations quantised per call; the attention
+              output projection and the head stay fp32 (quantising those costs cosine);
+``int8_mlp``  the same for the MLP layers only (more accurate, less fast).
 
-The paper preset (480 x 480, 902 tokens per slice) gains more: 3.6 s in fp32 eager,
-0.35 s with bf16 weights (cosine 0.99998).
+``precision='auto'`` builds every candidate, keeps those whose descriptors of probe inputs
+have cosine >= ``MIN_COSINE`` to fp32, times them interleaved (``PATH_RUNS`` runs after a
+warm-up) and keeps the fastest; fp32 is always a candidate, so the path is never slower
+than fp32 on the machine at hand. ``.paths_ms`` holds what was measured, ``.precision`` the
+choice. A fixed precision skips the measurement.
 
-bf16 weights are kept: 2x faster, outputs equal to fp32 within the 0.999 bound, no extra
-dependency; tracing gains ~8% but fixes the input shape and TorchScript is deprecated, and
-ONNX Runtime would add a 280 MB dependency to be slower. The precision is chosen at
-construction: ``'auto'`` uses bf16 only if the CPU supports it natively *and* the bf16
-descriptor of a probe input has cosine >= ``MIN_COSINE`` to the fp32 one; otherwise fp32.
-The descriptor is re-normalised in fp32.
+Measured on the 2-core development machine (Xeon with AMX; cpu preset, batch 1, one
+thread, machine shared, medians of interleaved runs): fp32 96 ms, int8 70 ms (cosine
+0.9990), int8_mlp 76 ms (0.9992), bf16 ~40 ms (0.99997); quantising every Linear layer:
+69 ms but cosine 0.990, refused. Tried earlier and not kept: ``jit.trace`` + freeze (8 %
+faster, fixes the input shape, TorchScript deprecated), ``torch.compile`` (34 s compile for
+no gain), ONNX Runtime (a 280 MB dependency; its int8 31 ms at cosine 0.9997).
 
-Threads: one per core is fastest on an idle machine (25 vs 37 ms with one thread), but
-OpenMP's barriers make it fragile when another process keeps the cores busy (a median of
-1 s was seen once on the shared machine); pass ``threads=1`` where that is the norm.
+Threads: one per core is fastest on an idle machine, but OpenMP's barriers make it fragile
+when another process keeps the cores busy; pass ``threads=1`` where that is the norm.
 """
 
 from __future__ import annotations
@@ -46,6 +36,8 @@ import ctypes
 import logging
 import math
 import os
+import statistics
+import time
 from collections.abc import Callable, Sequence
 from typing import Literal
 
@@ -59,7 +51,10 @@ from forestlpr_ros.model.network import ForestLPR
 
 LOGGER = logging.getLogger(__name__)
 MIN_COSINE = 0.999
-Precision = Literal['auto', 'fp32', 'bf16']
+#: Timed runs per candidate path when ``precision='auto'`` (after one warm-up run each).
+PATH_RUNS = 5
+Precision = Literal['auto', 'fp32', 'bf16', 'int8', 'int8_mlp']
+PATHS = ('fp32', 'bf16', 'int8', 'int8_mlp')
 
 
 def available_cores() -> int:
@@ -100,9 +95,9 @@ class DescriptorExtractor:
     (``bev_slices``' output); any ``G`` is resized to the model's input size.
 
     ``threads``: ``torch.set_num_threads`` for the process (default: all available cores).
-    ``precision``: ``'auto'`` (see module docstring), ``'fp32'`` or ``'bf16'``; the choice is
-    ``.precision``. In bf16 the extractor holds only its bf16 copy (``.model``): callers that
-    drop their own reference to the fp32 model free its memory.
+    ``precision``: ``'auto'`` (measure, see the module docstring) or one of ``PATHS``; the
+    path used is ``.precision``. Only the chosen path's model is kept (``.model``): callers
+    that drop their own reference to the fp32 model free its memory.
     """
 
     def __init__(
@@ -114,8 +109,8 @@ class DescriptorExtractor:
         threads: int | None = None,
         batch_size: int = 8,
     ) -> None:
-        if precision not in ('auto', 'fp32', 'bf16'):
-            raise BadConfig(f'precision must be auto, fp32 or bf16, got {precision!r}')
+        if precision not in ('auto', *PATHS):
+            raise BadConfig(f'precision must be auto or one of {PATHS}, got {precision!r}')
         if model.num_slices != config.bev.num_slices:
             raise BadConfig(
                 f'model takes {model.num_slices!r} slices, config.bev.num_slices is '
@@ -128,35 +123,60 @@ class DescriptorExtractor:
         self.threads = threads or available_cores()
         torch.set_num_threads(self.threads)
         model.eval()
-        self.probe_cosine = 1.0
-        self.model = model
-        if precision == 'bf16' or (precision == 'auto' and native_bf16()):
-            fast = copy.deepcopy(model).to(torch.bfloat16).eval()
-            if precision == 'auto':
-                self.probe_cosine = self._probe_cosine(model, fast)
-            if precision == 'bf16' or self.probe_cosine >= MIN_COSINE:
-                self.model = fast  # only the bf16 copy is kept
-            else:
-                LOGGER.info(
-                    'bf16 probe cosine %.5f < %.3f: using fp32', self.probe_cosine, MIN_COSINE
-                )
-            del fast
+        #: Median ms per submap of every path timed at construction ('auto' only).
+        self.paths_ms: dict[str, float] = {}
+        #: Cosine to fp32 of every path built, on the probe inputs (worst probe).
+        self.path_cosines: dict[str, float] = {'fp32': 1.0}
+        if precision == 'auto':
+            self.precision, self.model = self._fastest_path(model)
+        else:
+            self.precision = precision
+            self.model = model if precision == 'fp32' else build_path(model, precision)
+        self.probe_cosine = self.path_cosines.get(self.precision, 1.0)
         self.dtype = next(self.model.parameters()).dtype
-        self.precision: str = 'bf16' if self.dtype == torch.bfloat16 else 'fp32'
         release_free_memory()
 
-    def _probe_cosine(self, reference_model: ForestLPR, fast_model: ForestLPR) -> float:
+    def _probes(self) -> torch.Tensor:
         grid = self.config.bev.grid_cells
-        probe = torch.from_numpy(synthetic_slices(self.num_slices, grid, seed=0)[None])
+        return torch.from_numpy(
+            np.stack([synthetic_slices(self.num_slices, grid, seed=s) for s in range(3)])
+        )
+
+    def _fastest_path(self, model: ForestLPR) -> tuple[str, torch.nn.Module]:
+        """Build the candidates, drop the inaccurate ones, time the rest, keep the fastest."""
+        probes = self._probes()
         with torch.inference_mode():
-            reference = reference_model(probe)
-            fast = F.normalize(fast_model(probe.to(torch.bfloat16)).float(), dim=-1)
-        return float(F.cosine_similarity(fast, reference, dim=-1).min())
+            reference = model(probes)
+        candidates: dict[str, torch.nn.Module] = {'fp32': model}
+        for path in PATHS[1:]:
+            if path == 'bf16' and not native_bf16():
+                continue
+            built = build_path(model, path)
+            with torch.inference_mode():
+                cosine = float(
+                    F.cosine_similarity(run_path(built, path, probes), reference, dim=-1).min()
+                )
+            self.path_cosines[path] = round(cosine, 6)
+            if cosine >= MIN_COSINE:
+                candidates[path] = built
+            else:
+                LOGGER.info('%s path cosine %.5f < %.3f: not used', path, cosine, MIN_COSINE)
+        single = probes[:1]
+        times: dict[str, list[float]] = {path: [] for path in candidates}
+        with torch.inference_mode():
+            for path, built in candidates.items():
+                run_path(built, path, single)  # warm-up: first-call allocations, kernels
+            for _ in range(PATH_RUNS):
+                for path, built in candidates.items():
+                    start = time.perf_counter()
+                    run_path(built, path, single)
+                    times[path].append((time.perf_counter() - start) * 1e3)
+        self.paths_ms = {path: round(statistics.median(t), 2) for path, t in times.items()}
+        best = min(self.paths_ms, key=self.paths_ms.get)
+        return best, candidates[best]
 
     def _run(self, slices: torch.Tensor) -> torch.Tensor:
-        if self.dtype == torch.float32:
-            return self.model(slices)
-        return F.normalize(self.model(slices.to(self.dtype)).float(), dim=-1)
+        return run_path(self.model, self.precision, slices)
 
     def _as_tensor(self, slices: np.ndarray | torch.Tensor) -> torch.Tensor:
         tensor = torch.as_tensor(np.asarray(slices, dtype=np.float32))
@@ -190,6 +210,38 @@ class DescriptorExtractor:
         if array.ndim != 3:
             raise BadConfig(f'expected slices (S, G, G), got shape {array.shape!r}')
         return self.describe_batch(array[None])[0]
+
+
+def build_path(model: ForestLPR, path: str) -> torch.nn.Module:
+    """A copy of ``model`` for ``path`` (see the module docstring); ``model`` is untouched."""
+    if path == 'bf16':
+        return copy.deepcopy(model).to(torch.bfloat16).eval()
+    if path in ('int8', 'int8_mlp'):
+        import warnings
+
+        from torch.ao import quantization
+
+        wanted = ('.mlp.',) if path == 'int8_mlp' else ('.mlp.', '.attn.qkv')
+        layers = {
+            name: quantization.per_channel_dynamic_qconfig
+            for name, module in model.named_modules()
+            if isinstance(module, torch.nn.Linear) and any(part in name for part in wanted)
+        }
+        with warnings.catch_warnings():
+            warnings.simplefilter('ignore')  # torch.ao.quantization's deprecation notice
+            return quantization.quantize_dynamic(copy.deepcopy(model), layers, dtype=torch.qint8)
+    if path == 'fp32':
+        return model
+    raise BadConfig(f'unknown inference path {path!r}')
+
+
+def run_path(model: torch.nn.Module, path: str, slices: torch.Tensor) -> torch.Tensor:
+    """Unit descriptors (B, D) float32 of ``slices`` (B, S, G, G) float32 on ``path``."""
+    if path == 'bf16':
+        return F.normalize(model(slices.to(torch.bfloat16)).float(), dim=-1)
+    if path == 'fp32':
+        return model(slices)
+    return F.normalize(model(slices), dim=-1)
 
 
 def release_free_memory() -> None:
