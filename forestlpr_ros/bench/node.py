@@ -15,6 +15,16 @@ search and verification.
   the node can go, so its queue fills and drops the oldest); results per second from the
   first publish to the last result.
 - rss_mb: the node process's peak resident memory (VmHWM) in MiB.
+- startup_s: from starting the process to its submap subscription being matched (imports,
+  model, the measured choice of inference path, database load).
+
+The database is not empty: ``--database-size`` other forest-like submaps (distinct seeds,
+stamps before the first place) are described in this process with the same checkpoint and
+loaded by the node, as a robot's map of hundreds of places would be. The peer a user would
+pick instead, MapClosures (the PyPI library), gets the same submaps in the same order: the
+``--database-size`` earlier ones, the first place and the timed revisits, one at a time
+after the node has stopped (so the two never share the cores); ``mapclosures_ms_p50`` is
+the median of its per-revisit call.
 """
 
 from __future__ import annotations
@@ -29,6 +39,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from forestlpr_ros.bench.machine import cpu_model
 
 DEFAULT_DOMAIN_ID = 68
 NS_PER_S = 1_000_000_000
@@ -50,6 +62,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         '--timeout', type=float, default=20.0, help='seconds to wait for one result'
     )
     parser.add_argument('--log', help='write the node log here (default: a temp file)')
+    parser.add_argument(
+        '--database-size',
+        type=int,
+        default=200,
+        help='earlier submaps both databases hold before the timed revisits',
+    )
+    parser.add_argument('--no-mapclosures', action='store_true', help='skip the MapClosures peer')
 
 
 def _peak_rss_mb(pid: int) -> float:
@@ -87,6 +106,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         parameters['node.checkpoint'] = str(Path(args.checkpoint).resolve())
     base = forest_like_cloud(num_points=args.points, seed=0).astype(np.float32)
     rng = np.random.default_rng(1)
+    peer = None if args.no_mapclosures else _mapclosures_peer()
+    database_size = max(0, int(args.database_size))
+    if database_size:
+        database_dir = log_path.parent / 'earlier_map'
+        _build_earlier_map(database_dir, database_size, args, peer)
+        parameters['node.database_path'] = str(database_dir)
+    sent: list[np.ndarray] = []
 
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=args.domain_id)
@@ -118,7 +144,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         counter[0] += 1
         stamp_ns = BASE_STAMP_NS + k * STAMP_STEP_NS
         jitter = rng.normal(0.0, 0.01, base.shape).astype(np.float32)
-        msg = numpy_to_pointcloud2(base + jitter, stamp_ns=stamp_ns)
+        cloud = base + jitter
+        msg = numpy_to_pointcloud2(cloud, stamp_ns=stamp_ns)
+        if len(sent) <= args.warmup + args.submaps:
+            sent.append(cloud)  # the first place and the timed revisits, for the peer
         published[stamp_ns] = time.monotonic()
         publisher.publish(msg)
         return stamp_ns
@@ -136,6 +165,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     latencies: list[float] = []
     missed = 0
     try:
+        started = time.monotonic()
         node_process.start()
         with Spinner([node], context=context):
             deadline = time.monotonic() + 120.0
@@ -145,7 +175,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                         f'lpr_node did not start; log {str(log_path)!r}:\n'
                         + node_process.log_text()[-2000:]
                     )
-                time.sleep(0.1)
+                time.sleep(0.02)
+            startup_s = time.monotonic() - started
             publish()  # the first place: no closure, fills the database
             time.sleep(3.0)
             for k in range(args.warmup + args.submaps):
@@ -186,8 +217,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         raise ForestLPRError(
             f'no loop closure came back from lpr_node; see its log {str(log_path)!r}'
         )
+    mapclosures_ms = _time_peer(peer, database_size, sent, args.warmup)
+    p50 = float(np.percentile(latencies, 50))
     return {
-        'latency_ms_p50': round(float(np.percentile(latencies, 50)), 1),
+        'latency_ms_p50': round(p50, 1),
         'latency_ms_p95': round(float(np.percentile(latencies, 95)), 1),
         'sustained_hz': round(float(sustained), 2),
         'rss_mb': round(float(rss), 1),
@@ -197,9 +230,62 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         'burst_results': len(done),
         'burst_published': args.burst,
         'stage_ms_p50': stages,
+        'startup_s': round(startup_s, 2),
+        'database_size': database_size,
+        'mapclosures_ms_p50': None if mapclosures_ms is None else round(mapclosures_ms, 1),
+        'ratio_to_mapclosures': None if not mapclosures_ms else round(p50 / mapclosures_ms, 3),
+        'inference_path': _logged_path(node_process.log_text()),
+        'cpu_model': cpu_model(),
         'cpu_count': os.cpu_count(),
         'load_avg_1min': round(max(load_before, os.getloadavg()[0]), 2),
     }
+
+
+def _mapclosures_peer():
+    from forestlpr_ros.evaluation.mapclosures_peer import MapClosuresRun
+
+    return MapClosuresRun()
+
+
+def _build_earlier_map(directory: Path, size: int, args: argparse.Namespace, peer) -> None:
+    """``size`` distinct forest-like submaps described with the node's checkpoint, saved.
+
+    The same submaps go into the MapClosures peer (``peer``), in the same order.
+    """
+    from forestlpr_ros.bench.clouds import forest_like_cloud
+    from forestlpr_ros.loop_closure.detector import LoopClosureDetector
+    from forestlpr_ros.model.checkpoint import default_checkpoint_path, load_checkpoint
+
+    loaded = load_checkpoint(args.checkpoint or default_checkpoint_path())
+    detector = LoopClosureDetector(loaded.config, checkpoint=loaded)
+    first_stamp = BASE_STAMP_NS - (size + 1) * STAMP_STEP_NS
+    for k in range(size):
+        cloud = forest_like_cloud(num_points=args.points, seed=10_000 + k)
+        detector.process(cloud, first_stamp + k * STAMP_STEP_NS)
+        if peer is not None:
+            peer.add_and_match(k, cloud)
+    detector.save_database(directory)
+
+
+def _time_peer(peer, first_id: int, clouds: list[np.ndarray], warmup: int) -> float | None:
+    """Median ms of the peer's call on the timed revisits (after the first place)."""
+    if peer is None or len(clouds) < 2:
+        return None
+    times = []
+    for k, cloud in enumerate(clouds):
+        start = time.perf_counter()
+        peer.add_and_match(first_id + k, cloud)
+        if k > warmup:
+            times.append((time.perf_counter() - start) * 1e3)
+    return float(np.median(times)) if times else None
+
+
+def _logged_path(log: str) -> str | None:
+    """The inference path the node logged at start-up ('descriptor path: int8 ...')."""
+    for line in log.splitlines():
+        if 'inference path' in line:
+            return line.split('inference path', 1)[1].strip(' :')[:200]
+    return None
 
 
 def _stage_medians(diagnostics: list[Any]) -> dict[str, float]:
@@ -226,8 +312,13 @@ def format_result(result: dict[str, Any]) -> str:
         f'({result["samples"]} samples, {result["missed"]} missed)\n'
         f'  sustained {result["sustained_hz"]} Hz ({result["burst_results"]} of '
         f'{result["burst_published"]} burst submaps processed; the rest dropped as designed)\n'
-        f'  peak RSS {result["rss_mb"]} MiB\n'
+        f'  peak RSS {result["rss_mb"]} MiB, start-up {result["startup_s"]} s, database '
+        f'{result["database_size"]} earlier submaps\n'
+        f'  MapClosures on the same submaps: {result["mapclosures_ms_p50"]} ms p50 per submap '
+        f'(ours {result["ratio_to_mapclosures"]}x of it)\n'
+        f'  inference path: {result["inference_path"]}; CPU {result["cpu_model"]}\n'
         f'  node stages p50 (ms): {result["stage_ms_p50"]}\n'
         f'  {result["cpu_count"]} CPUs, load average {result["load_avg_1min"]}\n'
-        f'  targets (cpu preset): p95 <= 300 ms, sustained >= 2 Hz, RSS <= 1024 MiB'
+        f'  targets (cpu preset): p50 <= 0.5 x MapClosures, p95 <= 300 ms, sustained >= 2 Hz, '
+        f'RSS <= 1024 MiB'
     )

@@ -52,7 +52,7 @@ from forestlpr_ros.model.network import ForestLPR
 LOGGER = logging.getLogger(__name__)
 MIN_COSINE = 0.999
 #: Timed runs per candidate path when ``precision='auto'`` (after one warm-up run each).
-PATH_RUNS = 5
+PATH_RUNS = 3
 Precision = Literal['auto', 'fp32', 'bf16', 'int8', 'int8_mlp']
 PATHS = ('fp32', 'bf16', 'int8', 'int8_mlp')
 
@@ -242,6 +242,25 @@ def run_path(model: torch.nn.Module, path: str, slices: torch.Tensor) -> torch.T
     if path == 'fp32':
         return model(slices)
     return F.normalize(model(slices), dim=-1)
+
+
+def describe_inference_path(extractor: object) -> str:
+    """One log line: the path an extractor chose, and what was measured to choose it."""
+    path = getattr(extractor, 'precision', 'unknown')
+    threads = getattr(extractor, 'threads', '?')
+    measured = getattr(extractor, 'paths_ms', {}) or {}
+    cosine = getattr(extractor, 'probe_cosine', 1.0)
+    line = f'inference path: {path}, {threads} threads'
+    if measured:
+        timings = ', '.join(f'{name} {ms:.1f}' for name, ms in measured.items())
+        line += f' (ms per submap measured at start-up: {timings}; cosine to fp32 {cosine:.5f})'
+    else:
+        line += ' (fixed, not measured)'
+    return (
+        line
+        + f'; CPU capability {torch.backends.cpu.get_cpu_capability()}, native bf16 '
+        + ('yes' if native_bf16() else 'no')
+    )
 
 
 def release_free_memory() -> None:

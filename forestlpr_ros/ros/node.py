@@ -241,6 +241,9 @@ class LprNode(Node):
         self._stopping = threading.Event()
 
         self.config, self.detector = self._configure()
+        from forestlpr_ros.model.inference import describe_inference_path
+
+        self.get_logger().info(describe_inference_path(self.detector.extractor))
         node_config = self.config.node
         self._poses = PoseBuffer()
         self._queue = BoundedQueue(node_config.queue_size)
