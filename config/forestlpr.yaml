@@ -8,6 +8,8 @@ preprocess:
     method: voxel
     voxel_size: 0.5
   csf:
+    method: grid
+    grid_lift: 0.005
     cloth_resolution: 0.3
     rigidness: 3
     time_step: 0.65
