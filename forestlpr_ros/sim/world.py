@@ -200,6 +200,7 @@ class Trees:
     falls: np.ndarray  # lost by falling (else removed)
     fall_azimuth: np.ndarray
     foliage_phase: np.ndarray
+    at_breast_height: np.ndarray  # True: (x, y) is the stem at breast height, else its base
 
     def __len__(self) -> int:
         return int(self.x.shape[0])
@@ -304,6 +305,76 @@ def _greedy_spacing(x: np.ndarray, y: np.ndarray, spacing: float, wanted: int) -
     return np.asarray(keep, dtype=np.int64)
 
 
+@dataclass
+class KnownTraits:
+    """Tree traits measured rather than drawn, one entry per tree (NaN: not known).
+
+    ``conifer`` is 1.0 (conifer), 0.0 (broadleaf) or NaN; angles in radians.
+    """
+
+    height: np.ndarray
+    conifer: np.ndarray
+    lean: np.ndarray
+    lean_azimuth: np.ndarray
+
+
+def _known_or(known: np.ndarray | None, drawn: np.ndarray) -> np.ndarray:
+    return drawn if known is None else np.where(np.isfinite(known), known, drawn)
+
+
+def grow_trees(
+    rng: np.random.Generator,
+    config: SimConfig,
+    x: np.ndarray,
+    y: np.ndarray,
+    z: np.ndarray,
+    dbh: np.ndarray,
+    known: KnownTraits | None = None,
+    at_breast_height: bool = False,
+) -> Trees:
+    """Trees at given stem positions and DBH, the rest from the preset's allometry.
+
+    ``known`` traits replace the draws, which are made all the same: a tree's other traits
+    do not depend on which of its traits were measured. ``at_breast_height``: ``(x, y)`` is
+    where the stem crosses breast height (as an inventory measures it), not its base.
+    """
+    tc = config.trees
+    change = config.change
+    n = x.shape[0]
+    # saturating allometry: 63% of the asymptote at DBH 0.3 m
+    tree_height = BREAST_HEIGHT_M + (tc.height_asymptote_m - BREAST_HEIGHT_M) * (
+        1.0 - np.exp(-dbh / 0.3)
+    )
+    tree_height = np.clip(
+        tree_height * (1.0 + tc.height_noise * rng.standard_normal(n)), *tc.height_range
+    )
+    conifer = rng.uniform(size=n) < tc.conifer_fraction
+    lean = np.abs(rng.normal(0.0, math.radians(tc.lean_std_deg), n))
+    lean_azimuth = rng.uniform(0.0, 2.0 * np.pi, n)
+    if known is not None:
+        tree_height = _known_or(known.height, tree_height)
+        conifer = _known_or(known.conifer, conifer).astype(bool)
+        lean = _known_or(known.lean, lean)
+        lean_azimuth = _known_or(known.lean_azimuth, lean_azimuth)
+    base_fraction = rng.uniform(*tc.crown_base_fraction, n)
+    crown_radius = (
+        tc.crown_radius_fraction * tree_height * rng.uniform(0.75, 1.25, n)
+    ) * np.where(conifer, 0.8, 1.0)
+    fork = (rng.uniform(size=n) < tc.fork_probability) & (tree_height > 8.0)
+    fork_fraction = rng.uniform(0.35, 0.7, n)
+    fork_azimuth = rng.uniform(0.0, 2.0 * np.pi, n)
+    rate = change.tree_loss_per_year / 12.0
+    loss_month = rng.exponential(1.0 / rate, n) if rate > 0 else np.full(n, np.inf)
+    falls = rng.uniform(size=n) < change.fallen_fraction
+    fall_azimuth = rng.uniform(0.0, 2.0 * np.pi, n)
+    foliage_phase = rng.uniform(-0.6, 0.6, n)
+    return Trees(
+        x, y, z, dbh, tree_height, conifer, lean, lean_azimuth,
+        base_fraction * tree_height, crown_radius, fork, fork_fraction, fork_azimuth,
+        loss_month, falls, fall_azimuth, foliage_phase, np.full(n, at_breast_height),
+    )  # fmt: skip
+
+
 class World:
     """A procedural forest for one seed and configuration (unbounded, tiled, lazy)."""
 
@@ -319,6 +390,8 @@ class World:
         self.grass_patches = FourierField(rng, 12, (0.6 * wavelength, 1.6 * wavelength), 0.0)
         self.grass_patches.scale_to_std(1.0)
         self._layouts: OrderedDict[tuple[int, int], TileLayout] = OrderedDict()
+        # how far (m) geometry anchored in a tile can reach beyond it: tall fallen trees
+        self.max_reach_m = 36.0
 
     def at(self, months: float) -> WorldState:
         """This world ``months`` months after the first visit."""
@@ -342,6 +415,24 @@ class World:
                 self._layouts.popitem(last=False)
         return layout
 
+    def trees(self, i: int, j: int) -> Trees:
+        """The overstorey of tile (i, j) (base draws)."""
+        return self.layout(i, j).trees
+
+    def _tree_layout(self, i: int, j: int) -> Trees:
+        """Procedural overstorey: positions and DBH drawn, the rest grown from them."""
+        tc = self.config.trees
+        size = self.tile_size
+        rng = make_rng(self.seed, STREAM_TREES, i, j)
+        wanted = rng.poisson(tc.density_per_ha * size * size / 1e4)
+        cx, cy = _uniform_positions(rng, 3 * wanted + 4, i * size, j * size, size)
+        keep = _greedy_spacing(cx, cy, tc.min_spacing_m, wanted)
+        x, y = cx[keep], cy[keep]
+        dbh = np.clip(
+            tc.dbh_median_m * np.exp(rng.normal(0.0, tc.dbh_sigma, keep.shape[0])), *tc.dbh_range
+        )
+        return grow_trees(rng, self.config, x, y, self.terrain.height(x, y), dbh)
+
     def _make_layout(self, i: int, j: int) -> TileLayout:
         cfg = self.config
         size = self.tile_size
@@ -350,42 +441,7 @@ class World:
         height = self.terrain.height
         change = cfg.change
 
-        # -- trees
-        tc = cfg.trees
-        rng = make_rng(self.seed, STREAM_TREES, i, j)
-        wanted = rng.poisson(tc.density_per_ha * area_ha)
-        cx, cy = _uniform_positions(rng, 3 * wanted + 4, x0, y0, size)
-        keep = _greedy_spacing(cx, cy, tc.min_spacing_m, wanted)
-        n = keep.shape[0]
-        x, y = cx[keep], cy[keep]
-        dbh = np.clip(tc.dbh_median_m * np.exp(rng.normal(0.0, tc.dbh_sigma, n)), *tc.dbh_range)
-        # saturating allometry: 63% of the asymptote at DBH 0.3 m
-        tree_height = BREAST_HEIGHT_M + (tc.height_asymptote_m - BREAST_HEIGHT_M) * (
-            1.0 - np.exp(-dbh / 0.3)
-        )
-        tree_height = np.clip(
-            tree_height * (1.0 + tc.height_noise * rng.standard_normal(n)), *tc.height_range
-        )
-        conifer = rng.uniform(size=n) < tc.conifer_fraction
-        lean = np.abs(rng.normal(0.0, math.radians(tc.lean_std_deg), n))
-        lean_azimuth = rng.uniform(0.0, 2.0 * np.pi, n)
-        base_fraction = rng.uniform(*tc.crown_base_fraction, n)
-        crown_radius = (
-            tc.crown_radius_fraction * tree_height * rng.uniform(0.75, 1.25, n)
-        ) * np.where(conifer, 0.8, 1.0)
-        fork = (rng.uniform(size=n) < tc.fork_probability) & (tree_height > 8.0)
-        fork_fraction = rng.uniform(0.35, 0.7, n)
-        fork_azimuth = rng.uniform(0.0, 2.0 * np.pi, n)
-        rate = change.tree_loss_per_year / 12.0
-        loss_month = rng.exponential(1.0 / rate, n) if rate > 0 else np.full(n, np.inf)
-        falls = rng.uniform(size=n) < change.fallen_fraction
-        fall_azimuth = rng.uniform(0.0, 2.0 * np.pi, n)
-        foliage_phase = rng.uniform(-0.6, 0.6, n)
-        trees = Trees(
-            x, y, height(x, y), dbh, tree_height, conifer, lean, lean_azimuth,
-            base_fraction * tree_height, crown_radius, fork, fork_fraction, fork_azimuth,
-            loss_month, falls, fall_azimuth, foliage_phase,
-        )  # fmt: skip
+        trees = self._tree_layout(i, j)
 
         # -- shrubs: patchy, turning over
         uc = cfg.understory
@@ -570,7 +626,7 @@ class WorldState:
     def tiles_near(self, x: float, y: float, radius: float) -> list[tuple[int, int]]:
         """Tiles whose geometry can come within ``radius`` of (x, y), in a fixed order."""
         size = self.world.tile_size
-        max_reach = 36.0
+        max_reach = self.world.max_reach_m
         i0, i1 = (
             math.floor((x - radius - max_reach) / size),
             math.floor((x + radius + max_reach) / size),
@@ -603,7 +659,7 @@ class WorldState:
         """The stem map inside a box (standing and fallen trees)."""
         parts = []
         for i, j in self.tiles_in_box(x0, y0, x1, y1):
-            t = self.world.layout(i, j).trees
+            t = self.world.trees(i, j)
             standing, fallen = self._tree_states(t)
             present = standing | fallen
             inside = present & (t.x >= x0) & (t.x <= x1) & (t.y >= y0) & (t.y <= y1)
@@ -716,6 +772,12 @@ class WorldState:
             radius = t.dbh[k] / 2.0 * rel**0.85
             flare = 1.0 + 0.3 * np.clip(1.0 - h / 0.8, 0.0, 1.0)
             return np.maximum(radius * flare, 0.012)
+
+        anchored = np.flatnonzero(t.at_breast_height)
+        if anchored.size:
+            # move the base so the stem crosses (x, y) where its diameter is the DBH
+            crossing = axis_point(BREAST_HEIGHT_M / t.height[anchored], anchored)
+            base[anchored, :2] -= crossing[:, :2] - base[anchored, :2]
 
         trees_idx = np.repeat(np.arange(n), fractions.size)
         f_all = np.tile(fractions, n)
