@@ -9,13 +9,20 @@ EPILOG = """examples:
   forestlpr simulate --preset karawatha --submaps 200 --out data/sim --bag --plot
   forestlpr simulate --preset venman --trajectory walk.txt --out data/sim --format bin
   forestlpr simulate --preset botanic --out data/sim --set submap.voxel_size_m=0.1
+  forestlpr simulate --preset venman --stems plot.csv --trajectory walk.txt --out data/sim
+  forestlpr simulate --preset anymal --stems test/data/stem_map_example.csv --submaps 60 \
+      --sequences 2 --out data/sim --plot
 
 Sequence i scans the same world at months 0, 6, 14, ... (--set 'months=[0, 3]') along the
 preset's route plan: the base route, the same route reversed, an alternative route through
 overlapping ground. A trajectory file has lines 'stamp x y z qx qy qz qw' (or is a
 Wild-Places pose CSV); its poses are the platform's (--trajectory-as body: the body stands on
 the terrain, the preset's mount and motion apply) or the sensor's (--trajectory-as sensor).
-The same arguments always write the same bytes.
+A stem map (--stems) is a CSV with a header naming at least x, y, dbh (metres, the frame
+of the trajectory or route), optionally height, kind or species (conifer / broadleaf),
+lean_deg, lean_azimuth_deg: those trees stand exactly there, the rest is drawn from the
+preset; generated routes are laid inside its extent. A bad file is reported with its row and
+column and nothing is written. The same arguments always write the same bytes.
 """
 
 
@@ -49,6 +56,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument('--plot', action='store_true', help='write the stem map and BEV slices')
     parser.add_argument('--trajectory', metavar='FILE', help='follow this pose file')
+    parser.add_argument(
+        '--stems',
+        metavar='FILE',
+        help="a forest inventory's stem map (CSV: x, y, dbh, ...) whose trees replace the "
+        "preset's",
+    )
     parser.add_argument(
         '--trajectory-as',
         choices=('body', 'sensor'),
@@ -96,6 +109,7 @@ def run(args: argparse.Namespace) -> int:
         plot=args.plot,
         trajectory=args.trajectory,
         trajectory_as=args.trajectory_as,
+        stems=args.stems,
         progress=True,
     )
     elapsed = time.perf_counter() - start
@@ -108,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
                 'sequences': [str(folder) for folder in folders],
                 'submaps': counts,
                 'seconds': round(elapsed, 2),
+                **({'stems': args.stems} if args.stems else {}),
             }
         )
     else:

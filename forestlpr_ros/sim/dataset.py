@@ -13,6 +13,9 @@ On disk (read back by :mod:`forestlpr_ros.io.dataset`)::
     <out>/<env>/<seq>/poses.csv                 %time,x,y,z,qx,qy,qz,qw (world_T_submap)
     <out>/<env>/<seq>/bag/                      with bag=True: rosbag2 MCAP, /submap + /odom
     <out>/<env>/plots/                          with plot=True: stem map, BEV slices
+
+With a stem map (``stems``, see :mod:`forestlpr_ros.sim.stems`) the trees are the
+inventory's and generated routes are laid inside its extent.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ import numpy as np
 
 from forestlpr_ros.errors import BadConfig
 from forestlpr_ros.sim.config import SimConfig, preset
+from forestlpr_ros.sim.stems import StemMap, StemMapWorld, make_world
 from forestlpr_ros.sim.submaps import SimulatedSubmap, SubmapSimulator
 from forestlpr_ros.sim.trajectory import (
     generate_route,
@@ -80,6 +84,7 @@ def build_sequence(
     trajectory: str | os.PathLike | None = None,
     trajectory_as: str = 'body',
     world: World | None = None,
+    stems: str | os.PathLike | StemMap | None = None,
 ) -> SubmapSimulator:
     """The simulator of one sequence (iterate it for :class:`SimulatedSubmap` with labels).
 
@@ -88,6 +93,8 @@ def build_sequence(
     'sensor' (see :func:`~forestlpr_ros.sim.trajectory.trajectory_from_poses`). ``submaps``
     None with a trajectory file: every keyframe the file allows. ``world``: reuse a
     :class:`World` (same config and seed) to share its cached tiles between sequences.
+    ``stems``: a stem map (CSV path or :class:`~forestlpr_ros.sim.stems.StemMap`) whose
+    trees replace the procedural ones; a generated route must fit inside its extent.
     """
     config = resolve_config(preset_or_config)
     if submaps is not None and submaps < 1:
@@ -95,9 +102,12 @@ def build_sequence(
     if sequence < 0:
         raise BadConfig(f'sequence must be >= 0, got {sequence!r}')
     if world is None:
-        world = World(config, seed)
+        world = make_world(config, seed, stems)
     elif world.seed != int(seed) or world.config is not config:
         raise BadConfig('world was built for another seed or configuration')
+    elif stems is not None and getattr(world, 'stem_map', None) is not stems:
+        raise BadConfig('give the stem map or a world built with it, not both')
+    area = world.stem_map.extent if isinstance(world, StemMapWorld) else None
     months = config.month_of(sequence)
     state = world.at(months)
     start_ns = sequence_start_ns(months, sequence)
@@ -114,9 +124,31 @@ def build_sequence(
         if submaps is None:
             raise BadConfig('submaps must be given for a generated route')
         motion_path = generate_route(
-            config, state, seed, sequence, route_length_m(config, submaps), start_ns
+            config, state, seed, sequence, route_length_m(config, submaps), start_ns, area
         )
-    return SubmapSimulator(state, motion_path, config, seed, sequence, submaps)
+    simulator = SubmapSimulator(state, motion_path, config, seed, sequence, submaps)
+    if area is not None and trajectory is not None:
+        _warn_outside(simulator, world.stem_map, sequence)
+    return simulator
+
+
+def _warn_outside(simulator: SubmapSimulator, stem_map: StemMap, sequence: int) -> None:
+    """A real walk may start outside the inventoried plot; say how much of it does."""
+    x0, y0, x1, y1 = stem_map.extent
+    xy = simulator.keyframe_poses()[:, :2, 3]
+    outside = (xy[:, 0] < x0) | (xy[:, 0] > x1) | (xy[:, 1] < y0) | (xy[:, 1] > y1)
+    if outside.any():
+        LOG.warning(
+            'sequence %s: %d of %d submaps lie outside the stem map (x [%.1f, %.1f] '
+            'y [%.1f, %.1f]): no trees there',
+            sequence_name(sequence),
+            int(outside.sum()),
+            outside.size,
+            x0,
+            x1,
+            y0,
+            y1,
+        )
 
 
 def simulate_sequence(
@@ -127,6 +159,7 @@ def simulate_sequence(
     submaps: int | None = 100,
     trajectory: str | os.PathLike | None = None,
     trajectory_as: str = 'body',
+    stems: str | os.PathLike | StemMap | None = None,
 ) -> Iterator[SimSubmap]:
     """Simulate one sequence in memory, yielding (stamp_ns, points (N, 3) float32, pose)."""
     for submap in build_sequence(
@@ -136,6 +169,7 @@ def simulate_sequence(
         submaps=submaps,
         trajectory=trajectory,
         trajectory_as=trajectory_as,
+        stems=stems,
     ):
         yield SimSubmap(submap.stamp_ns, submap.points, submap.pose)
 
@@ -164,13 +198,16 @@ def simulate_dataset(
     plot: bool = False,
     trajectory: str | os.PathLike | None = None,
     trajectory_as: str = 'body',
+    stems: str | os.PathLike | StemMap | None = None,
     progress: bool = False,
 ) -> list[Path]:
     """Write ``sequences`` sequences of ``submaps`` submaps each; returns their folders.
 
     ``fmt`` 'pcd' (binary_compressed x y z) or 'bin' (float32 x y z intensity); ``bag`` also
-    writes a rosbag2 MCAP per sequence; ``plot`` writes pictures (stem map with the routes,
-    one submap's BEV slices). Existing cloud files of the same names are replaced.
+    writes a rosbag2 MCAP per sequence; ``plot`` writes pictures (stem map with the
+    trajectories and submap positions, one submap's BEV slices); ``stems`` a stem map whose
+    trees replace the procedural ones. Every input (stem map, trajectory file, routes) is
+    checked before anything is written. Existing cloud files of the same names are replaced.
     """
     from forestlpr_ros.config import dump_config
     from forestlpr_ros.io.atomic import atomic_write_text
@@ -181,34 +218,45 @@ def simulate_dataset(
         raise BadConfig(f'format must be one of {list(FORMATS)!r}, got {fmt!r}')
     if sequences < 1:
         raise BadConfig(f'sequences must be >= 1, got {sequences!r}')
+    world = make_world(config, seed, stems)
+    pending: list[SubmapSimulator | None] = [
+        build_sequence(
+            config,
+            seed=seed,
+            sequence=sequence,
+            submaps=submaps,
+            trajectory=trajectory,
+            trajectory_as=trajectory_as,
+            world=world,
+        )
+        for sequence in range(sequences)
+    ]
+    paths = [simulator.trajectory.path_xy() for simulator in pending]
+    total = sum(len(simulator) for simulator in pending)
     env_dir = Path(out_dir) / config.name
     env_dir.mkdir(parents=True, exist_ok=True)
     header = (
         f'# forestlpr simulate: environment {config.name!r}, seed {int(seed)}, '
         f'{sequences} sequence(s), months {[config.month_of(i) for i in range(sequences)]}\n'
     )
+    if isinstance(world, StemMapWorld):
+        stem_map = world.stem_map
+        header += (
+            f'# stem map {stem_map.source!r}: {stem_map.describe()}, sha256 {stem_map.digest}\n'
+        )
     atomic_write_text(env_dir / 'simulation.yaml', header + dump_config(config))
-    world = World(config, seed)
     bar = None
     if progress:
         from tqdm import tqdm
 
-        total = sequences * submaps if submaps is not None else None
         bar = tqdm(total=total, unit='submap', desc=f'simulate {config.name}')
     folders: list[Path] = []
     routes: list[np.ndarray] = []
     example: SimulatedSubmap | None = None
     try:
         for sequence in range(sequences):
-            simulator = build_sequence(
-                config,
-                seed=seed,
-                sequence=sequence,
-                submaps=submaps,
-                trajectory=trajectory,
-                trajectory_as=trajectory_as,
-                world=world,
-            )
+            # released once written: a finished sequence's tile meshes are not kept
+            simulator, pending[sequence] = pending[sequence], None
             folder = env_dir / sequence_name(sequence)
             clouds_dir = folder / 'Clouds'
             clouds_dir.mkdir(parents=True, exist_ok=True)
@@ -237,7 +285,7 @@ def simulate_dataset(
     if plot:
         from forestlpr_ros.sim.plot import plot_dataset
 
-        plot_dataset(env_dir / 'plots', world.at(config.month_of(0)), routes, example)
+        plot_dataset(env_dir / 'plots', world.at(config.month_of(0)), paths, routes, example)
     return folders
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from forestlpr_ros.errors import BadDataset
+from forestlpr_ros.errors import BadConfig, BadDataset
 from forestlpr_ros.sim.config import RouteConfig, SimConfig
 from forestlpr_ros.sim.sensor import PlatformMotion, level_frames
 from forestlpr_ros.sim.world import WorldState, make_rng
@@ -321,11 +321,14 @@ def generate_route(
     sequence: int,
     length_m: float,
     start_ns: int,
+    area: tuple[float, float, float, float] | None = None,
 ) -> Trajectory:
     """A generated route of at least ``length_m`` metres for sequence ``sequence``.
 
     The base shape is drawn from ``seed`` alone, so 'base' and 'reverse' sequences share it;
     'alternative' sequences draw another one, rotated and shifted to overlap partly.
+    ``area`` (x0, y0, x1, y1): the route is laid out around its centre and must stay inside
+    it (:class:`~forestlpr_ros.errors.BadConfig` otherwise); without it, around the origin.
     """
     route: RouteConfig = config.route
     plan = route.plan[sequence % len(route.plan)]
@@ -343,6 +346,8 @@ def generate_route(
     if variant:
         shift_angle = rng.uniform(0.0, 2.0 * np.pi)
         base = base + 0.25 * extent * np.array([math.cos(shift_angle), math.sin(shift_angle)])
+    if area is not None:
+        base = base + np.array([(area[0] + area[2]) / 2.0, (area[1] + area[3]) / 2.0])
     base = _resample(base, PATH_STEP_M, closed)
     window = max(int(round(2.0 * route.corner_radius_m / PATH_STEP_M)), 1)
     base = _smooth(base, window, closed)
@@ -352,6 +357,8 @@ def generate_route(
     )
     base = avoid_obstacles(base, centres, radii, hard, route.clearance_m, closed)
     base = _resample(base, PATH_STEP_M, closed)
+    if area is not None:
+        _check_route_fits(base, area, route, plan, sequence, extent)
 
     if plan == 'reverse':
         laps = tuple(-d for d in reversed(laps))
@@ -359,6 +366,38 @@ def generate_route(
     repeats = max(1, math.ceil(length_m / (lap_length * len(laps))))
     legs = _lap_legs(base, laps * repeats, closed)
     return _timed_trajectory(legs, route, state, seed, sequence, config, start_ns, length_m)
+
+
+def _check_route_fits(
+    path: np.ndarray,
+    area: tuple[float, float, float, float],
+    route: RouteConfig,
+    plan: str,
+    sequence: int,
+    extent: float,
+) -> None:
+    lo, hi = path.min(axis=0), path.max(axis=0)
+    if lo[0] >= area[0] and lo[1] >= area[1] and hi[0] <= area[2] and hi[1] <= area[3]:
+        return
+    area_size = np.array([area[2] - area[0], area[3] - area[1]])
+    route_size = hi - lo
+    fitting = math.floor(0.9 * extent * float(np.min(area_size / np.maximum(route_size, 1e-9))))
+    if fitting < 5:
+        advice = 'the stem map is too small for any route: give a trajectory file instead'
+    elif fitting < route.min_extent_m:
+        advice = (
+            f'a smaller route walked in more laps fits: --set route.min_extent_m={fitting} '
+            f'--set route.max_extent_m={fitting}'
+        )
+    else:
+        advice = f'a smaller route walked in more laps fits: --set route.max_extent_m={fitting}'
+    raise BadConfig(
+        f'the {route.shape} route of sequence {sequence + 1:02d} ({plan}) spans '
+        f'{route_size[0]:.0f} x {route_size[1]:.0f} m, x [{lo[0]:.1f}, {hi[0]:.1f}] '
+        f'y [{lo[1]:.1f}, {hi[1]:.1f}], but the stem map covers {area_size[0]:.0f} x '
+        f'{area_size[1]:.0f} m, x [{area[0]:.1f}, {area[2]:.1f}] y [{area[1]:.1f}, '
+        f'{area[3]:.1f}]: {advice}'
+    )
 
 
 def _timed_trajectory(
