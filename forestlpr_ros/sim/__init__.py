@@ -9,6 +9,8 @@ Entry points (see :mod:`forestlpr_ros.sim.dataset`):
 - :func:`simulate_dataset` -- sequences written in the Wild-Places layout (and bags);
 - :func:`~forestlpr_ros.sim.world.world_at` -- the world of a seed at a month;
 - :func:`~forestlpr_ros.sim.config.preset` -- 'venman', 'karawatha', 'anymal', 'botanic'.
+- :func:`~forestlpr_ros.sim.stems.read_stem_map` -- a real inventory's trees (``stems=``
+  of the entry points above) in place of the procedural ones.
 
 Only numpy and scipy are needed to import this package; open3d is imported when rays are
 cast.
