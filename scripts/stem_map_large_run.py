@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import platform
 import resource
 import threading
@@ -235,6 +236,7 @@ def main() -> None:
                 'rss_before_mib': round(rss_before),
                 'rss_at_quarters_mib': [round(v) for v in quarters] if samples else [],
                 'cpu': cpu_model(),
+                'load_average_1min_at_end': round(os.getloadavg()[0], 2),
             },
             indent=1,
         )
