@@ -10,8 +10,7 @@ EPILOG = """examples:
   forestlpr simulate --preset venman --trajectory walk.txt --out data/sim --format bin
   forestlpr simulate --preset botanic --out data/sim --set submap.voxel_size_m=0.1
   forestlpr simulate --preset venman --stems plot.csv --trajectory walk.txt --out data/sim
-  forestlpr simulate --preset anymal --stems docs/stem_map_example.csv --submaps 60 \
-      --sequences 2 --out data/sim --plot
+  forestlpr simulate --preset anymal --stems docs/stem_map_example.csv --out sim --plot
 
 Sequence i scans the same world at months 0, 6, 14, ... (--set 'months=[0, 3]') along the
 preset's route plan: the base route, the same route reversed, an alternative route through
