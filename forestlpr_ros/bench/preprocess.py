@@ -23,14 +23,14 @@ import statistics
 import time
 from typing import Any
 
+#: ``forestlpr bench preprocess`` takes --config / --set (``args.forestlpr_config``).
+CONFIGURABLE = True
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--points', type=int, default=300_000, help='points in the cloud')
     parser.add_argument('--runs', type=int, default=5, help='timed runs (after one warm-up)')
     parser.add_argument('--seed', type=int, default=0, help='seed of the generated cloud')
-    from forestlpr_ros.cli.common import add_config_options
-
-    add_config_options(parser)
     parser.add_argument(
         '--reference-runs',
         type=int,
@@ -41,10 +41,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from forestlpr_ros.bench.clouds import forest_scene
-    from forestlpr_ros.cli.common import config_from_args
     from forestlpr_ros.preprocessing import Preprocessor
 
-    full_config = config_from_args(args)
+    full_config = args.forestlpr_config
     config = full_config.preprocess
     scene = forest_scene(args.points, args.seed)
     points = scene.points

@@ -6,7 +6,7 @@ import argparse
 import importlib
 
 from forestlpr_ros.bench import BENCHMARKS
-from forestlpr_ros.cli.common import print_json
+from forestlpr_ros.cli.common import add_config_options, config_from_args, print_json
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -22,11 +22,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         module = importlib.import_module(f'forestlpr_ros.bench.{module_name}')
         sub = benches.add_parser(name, help=module.__doc__.strip().splitlines()[0])
         module.add_arguments(sub)
+        if getattr(module, 'CONFIGURABLE', False):
+            add_config_options(sub)
         sub.add_argument('--json', action='store_true', help='print one JSON object')
         sub.set_defaults(func=lambda args, module=module: _run(module, args))
 
 
 def _run(module, args: argparse.Namespace) -> int:
+    """Run one benchmark; a configurable one gets ``args.forestlpr_config`` (--config/--set)."""
+    if getattr(module, 'CONFIGURABLE', False):
+        args.forestlpr_config = config_from_args(args)
     result = module.run(args)
     if args.json:
         print_json(result)
