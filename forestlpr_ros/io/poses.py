@@ -1,4 +1,4 @@
-"""Wild-Places pose CSVs and quaternion <-> rotation matrix helpers.
+"""Wild-Places pose CSVs and quaternion <-> rotation matrix helpers (scipy's Rotation).
 
 A pose CSV has one row per submap: a stamp, the position ``x, y, z`` (metres) and the
 orientation quaternion ``qx, qy, qz, qw`` of world_T_submap. Two header conventions exist:
@@ -85,55 +85,26 @@ def format_stamp_seconds(stamp_ns: int) -> str:
 
 def quaternion_to_matrix(quaternions: np.ndarray) -> np.ndarray:
     """(..., 4) quaternions (x, y, z, w), any norm > 0 -> (..., 3, 3) float64 rotations."""
+    from scipy.spatial.transform import Rotation
+
     q = np.asarray(quaternions, dtype=np.float64)
     if q.shape[-1:] != (4,):
         raise ValueError(f'quaternions must have shape (..., 4), got {q.shape!r}')
     norm = np.linalg.norm(q, axis=-1, keepdims=True)
     if np.any(~(norm > 1e-12)):
         raise ValueError('quaternion with zero (or non-finite) norm')
-    x, y, z, w = np.moveaxis(q / norm, -1, 0)
-    rotation = np.empty(q.shape[:-1] + (3, 3), dtype=np.float64)
-    rotation[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    rotation[..., 0, 1] = 2 * (x * y - z * w)
-    rotation[..., 0, 2] = 2 * (x * z + y * w)
-    rotation[..., 1, 0] = 2 * (x * y + z * w)
-    rotation[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    rotation[..., 1, 2] = 2 * (y * z - x * w)
-    rotation[..., 2, 0] = 2 * (x * z - y * w)
-    rotation[..., 2, 1] = 2 * (y * z + x * w)
-    rotation[..., 2, 2] = 1 - 2 * (x * x + y * y)
-    return rotation
+    flat = Rotation.from_quat(q.reshape(-1, 4)).as_matrix()
+    return flat.reshape(q.shape[:-1] + (3, 3))
 
 
 def matrix_to_quaternion(rotations: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) rotations -> (..., 4) unit quaternions (x, y, z, w) with w >= 0.
+    """(..., 3, 3) rotations -> (..., 4) unit quaternions (x, y, z, w) with w >= 0."""
+    from scipy.spatial.transform import Rotation
 
-    Shepperd's method: each rotation uses the largest of trace and the diagonal, so the result
-    stays accurate near 180 degrees.
-    """
     m = np.asarray(rotations, dtype=np.float64)
     if m.shape[-2:] != (3, 3):
         raise ValueError(f'rotations must have shape (..., 3, 3), got {m.shape!r}')
-    flat = m.reshape(-1, 3, 3)
-    trace = np.trace(flat, axis1=1, axis2=2)
-    decision = np.stack([flat[:, 0, 0], flat[:, 1, 1], flat[:, 2, 2], trace], axis=1)
-    choice = np.argmax(decision, axis=1)
-    q = np.empty((flat.shape[0], 4), dtype=np.float64)
-    for i in range(3):
-        rows = choice == i
-        j, k = (i + 1) % 3, (i + 2) % 3
-        r = flat[rows]
-        q[rows, i] = 1 - trace[rows] + 2 * r[:, i, i]
-        q[rows, j] = r[:, j, i] + r[:, i, j]
-        q[rows, k] = r[:, k, i] + r[:, i, k]
-        q[rows, 3] = r[:, k, j] - r[:, j, k]
-    rows = choice == 3
-    r = flat[rows]
-    q[rows, 0] = r[:, 2, 1] - r[:, 1, 2]
-    q[rows, 1] = r[:, 0, 2] - r[:, 2, 0]
-    q[rows, 2] = r[:, 1, 0] - r[:, 0, 1]
-    q[rows, 3] = 1 + trace[rows]
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q = Rotation.from_matrix(m.reshape(-1, 3, 3)).as_quat()
     q[q[:, 3] < 0] *= -1
     return q.reshape(m.shape[:-2] + (4,))
 
