@@ -8,9 +8,9 @@ import numpy as np
 
 from forestlpr_ros.config import with_overrides
 from forestlpr_ros.sim.config import preset
+from forestlpr_ros.sim.layout import World
 from forestlpr_ros.sim.scene import CastScene
 from forestlpr_ros.sim.sensor import Lidar, PlatformMotion, level_frames, rot_y, rot_z
-from forestlpr_ros.sim.world import World
 
 EMPTY = {
     'trees.density_per_ha': 0.0,

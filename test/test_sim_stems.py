@@ -14,8 +14,8 @@ from forestlpr_ros.errors import BadConfig, BadDataset
 from forestlpr_ros.sim import meshes
 from forestlpr_ros.sim.config import preset
 from forestlpr_ros.sim.dataset import build_sequence
+from forestlpr_ros.sim.layout import World
 from forestlpr_ros.sim.stems import StemMapWorld, read_stem_map
-from forestlpr_ros.sim.world import World
 
 EXAMPLE = Path(__file__).resolve().parents[1] / 'docs' / 'stem_map_example.csv'
 

@@ -11,7 +11,8 @@ from forestlpr_ros.config import with_overrides
 from forestlpr_ros.errors import BadConfig
 from forestlpr_ros.sim import meshes
 from forestlpr_ros.sim.config import PRESETS, preset
-from forestlpr_ros.sim.world import World, world_at
+from forestlpr_ros.sim.layout import World
+from forestlpr_ros.sim.world import world_at
 
 
 def _tile_bytes(state, i, j) -> bytes:

@@ -30,6 +30,7 @@ import numpy as np
 
 from forestlpr_ros.errors import BadConfig
 from forestlpr_ros.sim.config import SimConfig, preset
+from forestlpr_ros.sim.layout import World
 from forestlpr_ros.sim.stems import StemMap, StemMapWorld, make_world
 from forestlpr_ros.sim.submaps import SimulatedSubmap, SubmapSimulator
 from forestlpr_ros.sim.trajectory import (
@@ -38,7 +39,6 @@ from forestlpr_ros.sim.trajectory import (
     sequence_start_ns,
     trajectory_from_poses,
 )
-from forestlpr_ros.sim.world import World
 
 LOG = logging.getLogger(__name__)
 FORMATS = ('pcd', 'bin')

@@ -25,17 +25,8 @@ import numpy as np
 
 from forestlpr_ros.errors import BadDataset
 from forestlpr_ros.sim.config import SimConfig
-from forestlpr_ros.sim.world import (
-    BREAST_HEIGHT_M,
-    STREAM_STEM_MAP_TREES,
-    KnownTraits,
-    TileLayout,
-    Trees,
-    World,
-    _take,
-    grow_trees,
-    make_rng,
-)
+from forestlpr_ros.sim.layout import KnownTraits, TileLayout, Trees, World, grow_trees, take
+from forestlpr_ros.sim.seeding import BREAST_HEIGHT_M, STREAM_STEM_MAP_TREES, make_rng
 
 REQUIRED_COLUMNS = ('x', 'y', 'dbh')
 NUMERIC_COLUMNS = ('x', 'y', 'dbh', 'height', 'lean_deg', 'lean_azimuth_deg')
@@ -372,11 +363,11 @@ class StemMapWorld(World):
         rocks, shrubs, saplings, grass = layout.rocks, layout.shrubs, layout.saplings, layout.grass
         return dataclasses.replace(
             layout,
-            shrubs=_take(shrubs, clear(shrubs.x, shrubs.y, 0.1)),
-            saplings=_take(saplings, clear(saplings.x, saplings.y, 0.2)),
-            grass=_take(grass, clear(grass.x, grass.y, 0.1)),
-            logs=_take(logs, keep_logs),
-            rocks=_take(rocks, clear(rocks.x, rocks.y, rocks.size[:, 0] + 0.05)),
+            shrubs=take(shrubs, clear(shrubs.x, shrubs.y, 0.1)),
+            saplings=take(saplings, clear(saplings.x, saplings.y, 0.2)),
+            grass=take(grass, clear(grass.x, grass.y, 0.1)),
+            logs=take(logs, keep_logs),
+            rocks=take(rocks, clear(rocks.x, rocks.y, rocks.size[:, 0] + 0.05)),
         )
 
 

@@ -20,8 +20,9 @@ import numpy as np
 from forestlpr_ros.sim import meshes
 from forestlpr_ros.sim.config import SimConfig
 from forestlpr_ros.sim.scene import SceneCache
+from forestlpr_ros.sim.seeding import hash_uniform, make_rng, zigzag
 from forestlpr_ros.sim.sensor import Lidar, cos_incidence
-from forestlpr_ros.sim.world import WorldState, hash_uniform, make_rng, zigzag
+from forestlpr_ros.sim.world import WorldState
 
 # leaves, grass and twigs: rays may pass them (see SubmapSimulator._cast_through_leaves)
 SOFT_LABELS = np.array([meshes.BRANCH, meshes.FOLIAGE, meshes.SHRUB, meshes.SAPLING, meshes.GRASS])

@@ -18,8 +18,9 @@ import numpy as np
 
 from forestlpr_ros.errors import BadConfig, BadDataset
 from forestlpr_ros.sim.config import RouteConfig, SimConfig
+from forestlpr_ros.sim.seeding import make_rng
 from forestlpr_ros.sim.sensor import PlatformMotion, level_frames
-from forestlpr_ros.sim.world import WorldState, make_rng
+from forestlpr_ros.sim.world import WorldState
 
 STREAM_ROUTE = 40
 STREAM_MOTION = 41
