@@ -1,5 +1,9 @@
-# forestlpr_ros configuration: the paper's defaults (Shen et al., CVPR 2025).
+# forestlpr_ros configuration of the shipped weights (forestlpr_ros/weights/forestlpr_cpu.pt):
+# the paper's pipeline (Shen et al., CVPR 2025) with the `cpu` model preset the weights were
+# trained with, and their own operating point as policy.distance_threshold. The built-in
+# defaults (`forestlpr config`) are the paper's, with its larger `paper` model.
 # Use with: forestlpr <command> --config config/forestlpr.yaml, or lpr_node -p config_file:=...
+# (the node always takes bev and model from its checkpoint; with other weights, change them).
 preprocess:
   denoise:
     enabled: true
@@ -36,17 +40,17 @@ bev:
   num_slices: 5
 model:
   variant: paper
-  image_size: 480
-  patch_size: 16
-  embed_dim: 384
+  image_size: 120
+  patch_size: 10
+  embed_dim: 192
   depth: 12
-  num_heads: 6
+  num_heads: 3
   mlp_ratio: 4.0
   levels:
   - 2
   - 7
   - 12
-  output_dim: 1024
+  output_dim: 512
   gem_p: 3.0
 database:
   index: flat
@@ -61,7 +65,7 @@ database:
   search_scope: all
   threads: 1
 policy:
-  distance_threshold: 0.044
+  distance_threshold: 0.044044044044044044
   ratio_test: 0.0
   ratio_min_separation_s: 30.0
   min_spacing_s: 0.0
@@ -99,4 +103,4 @@ node:
   odom_tolerance_s: 0.5
   diagnostics_period_s: 1.0
   marker_frame: ''
-
+  session_jump_s: 5.0

@@ -3,9 +3,13 @@
 #   lpr_node --ros-args --params-file config/lpr_node.yaml
 #   ros2 run forestlpr_ros lpr_node --ros-args --params-file config/lpr_node.yaml
 # preprocess.*, bev.* and model.* are not listed: they default to what the checkpoint was
-# trained with (baked into the weights and the database; read-only). To start from the CLI's
-# YAML instead, pass -p config_file:=config/forestlpr.yaml (these parameters still override).
-# The top key is the node name ('/**' would match any node).
+# trained with (baked into the weights and the database; read-only). Nor is
+# policy.distance_threshold: each checkpoint carries its own operating point (shipped: 0.044),
+# add it here only to override that. The values below are the shipped weights' own; any
+# listed value overrides the checkpoint's. Integers are fine for doubles (exclude_recent_s:
+# 600). To start from the CLI's YAML instead, pass -p config_file:=config/forestlpr.yaml
+# (these parameters still override). The top key is the node name ('/**' would match any
+# node).
 lpr_node:
   ros__parameters:
     database:
@@ -21,7 +25,6 @@ lpr_node:
       search_scope: all
       threads: 1
     policy:
-      distance_threshold: 0.044
       ratio_test: 0.0
       ratio_min_separation_s: 30.0
       min_spacing_s: 0.0
@@ -59,3 +62,4 @@ lpr_node:
       odom_tolerance_s: 0.5
       diagnostics_period_s: 1.0
       marker_frame: ''
+      session_jump_s: 5.0

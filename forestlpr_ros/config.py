@@ -363,7 +363,12 @@ class VerificationConfig:
 
 @dataclass
 class NodeConfig:
-    """ROS-side settings of lpr_node (topics, QoS, queue, persistence)."""
+    """ROS-side settings of lpr_node (topics, QoS, queue, persistence, sessions).
+
+    ``session_jump_s``: a submap stamped more than this before the previous one (a bag
+    played again, a clock reset) starts a new session instead of being rejected; smaller
+    steps back are out-of-order submaps and are rejected.
+    """
 
     submap_topic: str = 'submap'
     odom_topic: str = ''
@@ -377,6 +382,7 @@ class NodeConfig:
     odom_tolerance_s: float = 0.5
     diagnostics_period_s: float = 1.0
     marker_frame: str = ''
+    session_jump_s: float = 5.0
 
     def __post_init__(self) -> None:
         _check(self.qos_depth >= 1, f'node.qos_depth must be >= 1, got {self.qos_depth!r}')
@@ -385,6 +391,15 @@ class NodeConfig:
         _check(
             self.autosave_period_s >= 0,
             f'node.autosave_period_s must be >= 0, got {self.autosave_period_s!r}',
+        )
+        _check(
+            self.autosave_period_s == 0 or bool(self.database_path),
+            f'node.autosave_period_s is {self.autosave_period_s!r} but node.database_path is '
+            'empty: set a database folder or autosave_period_s 0',
+        )
+        _check(
+            self.session_jump_s >= 0,
+            f'node.session_jump_s must be >= 0, got {self.session_jump_s!r}',
         )
         _check(
             self.odom_tolerance_s >= 0,
@@ -474,6 +489,13 @@ def _coerce(value: Any, annotation: Any, where: str) -> Any:
             raise BadConfig(f'{where} must be a string, got {value!r}')
         return value
     return value
+
+
+def coerce_value(value: Any, annotation: Any, where: str) -> Any:
+    """``value`` as a field typed ``annotation`` holds it: integers for floats, whole floats
+    for integers, lists for tuples, one of a Literal's choices; BadConfig naming ``where``
+    otherwise."""
+    return _coerce(value, annotation, where)
 
 
 def from_dict(cls: type[T], data: dict[str, Any], where: str = '') -> T:

@@ -25,8 +25,11 @@ def test_defaults_are_the_papers():
     assert config.model.levels == (2, 7, 12) and config.model.output_dim == 1024
 
 
-def test_shipped_yaml_matches_defaults_and_lists_every_key():
-    assert load_config('config/forestlpr.yaml') == ForestLPRConfig()
+def test_shipped_yaml_is_the_shipped_weights_configuration_and_lists_every_key():
+    from forestlpr_ros.model.checkpoint import default_checkpoint_path, load_checkpoint
+
+    shipped = load_checkpoint(default_checkpoint_path()).config
+    assert load_config('config/forestlpr.yaml') == shipped  # so the node never warns on it
     listed = flatten(from_dict(ForestLPRConfig, yaml.safe_load(open('config/forestlpr.yaml'))))
     raw = yaml.safe_load(open('config/forestlpr.yaml'))
 

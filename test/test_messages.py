@@ -60,13 +60,29 @@ def test_lio_sam_message_is_newer_then_older_seconds():
     assert list(msg.layout.dim) == []
 
 
+def test_lio_sam_accepts_only_newer_closures_of_one_session():
+    assert messages.lio_sam_accepts(_closure())
+    assert not messages.lio_sam_accepts(_closure(query_run_id=1, match_run_id=0))
+    same_stamp = _closure(match_stamp_ns=1_700_000_123_456_789_012)
+    assert not messages.lio_sam_accepts(same_stamp)  # [t, t] is no loop for LIO-SAM
+    newer_match = _closure(match_stamp_ns=1_700_000_200_000_000_000)
+    assert not messages.lio_sam_accepts(newer_match)
+    # the message itself keeps (query, match) and never swaps them
+    assert messages.lio_sam_message(newer_match).data[1] > messages.lio_sam_message(
+        newer_match
+    ).data[0]
+
+
 def test_rich_record_round_trips_through_cdr():
-    closures = [_closure(), _closure(query_id=42, match_id=8, yaw=-2.5, verified=False)]
+    closures = [
+        _closure(),
+        _closure(query_id=42, match_id=8, yaw=-2.5, verified=False, query_run_id=3),
+    ]
     msg = messages.loop_closures_message(closures)
-    assert [d.label for d in msg.layout.dim] == ['closure', messages.LAYOUT_NAME]
-    assert [d.size for d in msg.layout.dim] == [2, 54]
-    assert msg.layout.dim[0].stride == 108
-    assert len(msg.data) == 2 * messages.ROW_SIZE == 108
+    assert [d.label for d in msg.layout.dim] == ['closure', 'forestlpr_loop_closure_v2']
+    assert [d.size for d in msg.layout.dim] == [2, 56]
+    assert msg.layout.dim[0].stride == 112
+    assert len(msg.data) == 2 * messages.ROW_SIZE == 112
     wire = deserialize_message(serialize_message(msg), Float64MultiArray)
     decoded = messages.decode_loop_closures(wire)
     assert len(decoded) == 2
@@ -82,20 +98,38 @@ def test_rich_record_round_trips_through_cdr():
         assert back.yaw_rad == pytest.approx(original.yaw_rad)
         np.testing.assert_allclose(back.transform, original.transform, atol=1e-12)
         np.testing.assert_allclose(back.covariance, original.covariance)
+        assert back.query_session == original.query_run_id
+        assert back.match_session == original.match_run_id
     # column meanings, read straight from the array
-    row = np.asarray(wire.data[:54])
+    row = np.asarray(wire.data[:56])
     assert row[messages.LOOP_CLOSURE_FIELDS.index('x')] == 1.25
+    second = np.asarray(wire.data[56:])
+    assert (second[54], second[55]) == (3.0, 0.0)  # query_session, match_session
     assert row[messages.LOOP_CLOSURE_FIELDS.index('cov_01')] == 0.004
     qz, qw = row[16], row[17]
     assert 2 * math.atan2(qz, qw) == pytest.approx(0.8)
 
 
 def test_decode_rejects_foreign_layouts():
-    with pytest.raises(ForestLPRError, match='not a forestlpr_loop_closure_v1'):
+    with pytest.raises(ForestLPRError, match='not a forestlpr_loop_closure_v2'):
         messages.decode_loop_closures(Float64MultiArray(data=[1.0, 2.0]))
     msg = messages.loop_closures_message([_closure()])
     msg.data = list(msg.data)[:-1]
-    with pytest.raises(ForestLPRError, match='53'):
+    with pytest.raises(ForestLPRError, match='55'):
+        messages.decode_loop_closures(msg)
+
+
+def test_version_1_records_still_decode_without_sessions():
+    msg = messages.loop_closures_message([_closure()])
+    msg.layout.dim[1].label = 'forestlpr_loop_closure_v1'
+    msg.layout.dim[1].size = msg.layout.dim[1].stride = 54
+    msg.layout.dim[0].stride = 54
+    msg.data = list(msg.data)[:54]
+    (back,) = messages.decode_loop_closures(msg)
+    assert back.query_stamp_ns == 1_700_000_123_456_789_012
+    assert back.query_session is None and back.match_session is None
+    msg.layout.dim[1].size = 56  # a v1 label with a v2 row is no known layout
+    with pytest.raises(ForestLPRError, match='not a'):
         messages.decode_loop_closures(msg)
 
 

@@ -18,9 +18,13 @@ On disk (``save(dir)``)::
                              pose_ids.npy, poses.npy, point_ids.npy, point_offsets.npy,
                              points.npy, index.faiss (faiss.serialize_index)
 
+    dir/backup-000006/       an earlier snapshot kept on purpose (:func:`keep_backup`)
+
 A snapshot is written into a temp folder (every file fsynced), renamed, and only then does
 CURRENT switch to it; the previous snapshot is removed after the switch. A crash at any
-moment leaves CURRENT naming a complete snapshot. No pickle anywhere.
+moment leaves CURRENT naming a complete snapshot. Saving an empty database over a
+non-empty snapshot first keeps that snapshot as a backup (hard links, no copy), and saves
+never remove backups: an accidental reset cannot destroy a map. No pickle anywhere.
 """
 
 from __future__ import annotations
@@ -32,7 +36,6 @@ import logging
 import os
 import re
 import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -42,7 +45,7 @@ import numpy as np
 
 from forestlpr_ros.config import DatabaseConfig, to_dict
 from forestlpr_ros.errors import BadDatabase
-from forestlpr_ros.io.atomic import atomic_write_text, fsync_dir
+from forestlpr_ros.io.atomic import atomic_write_text, fsync_dir, temp_dir
 
 logger = logging.getLogger(__name__)
 
@@ -50,7 +53,9 @@ FORMAT_NAME = 'forestlpr_place_db'
 FORMAT_VERSION = 1
 CURRENT_NAME = 'CURRENT'
 SNAPSHOT_PREFIX = 'snapshot-'
+BACKUP_PREFIX = 'backup-'
 _SNAPSHOT_RE = re.compile(r'^snapshot-(\d{6,})$')
+_BACKUP_RE = re.compile(r'^backup-(\d{6,})$')
 
 Scope = Literal['all', 'same_run', 'other_runs']
 _SCOPES = ('all', 'same_run', 'other_runs')
@@ -492,9 +497,12 @@ class PlaceDatabase:
         """Write a new snapshot into ``directory`` atomically; returns the snapshot folder."""
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
+        if len(self) == 0 and stored_count(directory):
+            backup = keep_backup(directory)
+            logger.warning('saving an empty database: the previous snapshot is kept as %s', backup)
         existing = _snapshot_numbers(directory)
         name = f'{SNAPSHOT_PREFIX}{(max(existing) + 1 if existing else 1):06d}'
-        temp = Path(tempfile.mkdtemp(prefix=f'.{name}.', suffix='.tmp', dir=directory))
+        temp = temp_dir(directory, f'.{name}.')
         try:
             files = self._write_files(temp)
             meta = {
@@ -517,14 +525,12 @@ class PlaceDatabase:
             shutil.rmtree(temp, ignore_errors=True)
             raise
         atomic_write_text(directory / CURRENT_NAME, name + '\n')
-        # Remove older snapshots and what interrupted saves left (temp folders and files).
+        # Remove older snapshots and what interrupted saves left (temp folders and files);
+        # backups stay.
         for entry in directory.iterdir():
             if entry.name == name:
                 continue
-            if entry.is_dir() and (
-                _SNAPSHOT_RE.match(entry.name)
-                or (entry.name.startswith(f'.{SNAPSHOT_PREFIX}') and entry.name.endswith('.tmp'))
-            ):
+            if entry.is_dir() and (_SNAPSHOT_RE.match(entry.name) or _is_temp_folder(entry.name)):
                 shutil.rmtree(entry, ignore_errors=True)
             elif entry.name.startswith(f'.{CURRENT_NAME}.') and entry.name.endswith('.tmp'):
                 entry.unlink(missing_ok=True)
@@ -686,18 +692,82 @@ def _write_durable(path: Path, data: bytes) -> dict[str, int | str]:
 
 
 def _snapshot_numbers(directory: Path) -> list[int]:
+    """Numbers of the snapshots and backups in ``directory`` (a new snapshot gets a larger one,
+    so it never takes a backup's number)."""
     numbers = []
     for entry in directory.iterdir():
-        match = _SNAPSHOT_RE.match(entry.name)
+        match = _SNAPSHOT_RE.match(entry.name) or _BACKUP_RE.match(entry.name)
         if match and entry.is_dir():
             numbers.append(int(match.group(1)))
     return numbers
 
 
+def _is_temp_folder(name: str) -> bool:
+    return name.startswith((f'.{SNAPSHOT_PREFIX}', f'.{BACKUP_PREFIX}')) and name.endswith('.tmp')
+
+
+def stored_count(directory: str | os.PathLike) -> int | None:
+    """Entries in the current snapshot of ``directory`` (from its meta.json), None when there
+    is no readable one."""
+    try:
+        return int(_read_meta(_resolve_snapshot(Path(directory)))['count'])
+    except BadDatabase:
+        return None
+
+
+def backups(directory: str | os.PathLike) -> list[Path]:
+    """The backup folders of ``directory``, oldest first."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return []
+    found = [entry for entry in directory.iterdir() if _BACKUP_RE.match(entry.name)]
+    return sorted(found, key=lambda entry: int(entry.name[len(BACKUP_PREFIX) :]))
+
+
+def keep_backup(directory: str | os.PathLike) -> Path | None:
+    """Keep the current snapshot of ``directory`` as ``backup-<its number>``, which later saves
+    never remove; returns that folder (None when there is no current snapshot).
+
+    Snapshot files are never rewritten, so the backup holds hard links to them (a copy where
+    links are not possible) and costs no space until the snapshot itself is removed. It is
+    assembled in a temp folder and renamed, so it is complete or absent. A backup is a
+    snapshot folder: ``PlaceDatabase.load(backup)`` reads it.
+    """
+    directory = Path(directory)
+    try:
+        folder = _resolve_snapshot(directory)
+    except BadDatabase:
+        return None
+    match = _SNAPSHOT_RE.match(folder.name)
+    if folder == directory or match is None:
+        return None
+    target = directory / f'{BACKUP_PREFIX}{match.group(1)}'
+    if target.is_dir():
+        return target
+    temp = temp_dir(directory, f'.{target.name}.')
+    try:
+        for entry in folder.iterdir():
+            if entry.is_file():
+                try:
+                    os.link(entry, temp / entry.name)
+                except OSError:
+                    shutil.copy2(entry, temp / entry.name)
+        fsync_dir(temp)
+        os.replace(temp, target)
+        fsync_dir(directory)
+    except BaseException:
+        shutil.rmtree(temp, ignore_errors=True)
+        raise
+    logger.info('kept snapshot %s as %s', folder, target)
+    return target
+
+
 def _resolve_snapshot(directory: Path) -> Path:
-    if (directory / 'meta.json').is_file():
-        return directory
+    """The snapshot folder ``directory`` stands for: the one its CURRENT names, else itself
+    when it is a snapshot folder (a backup, a copied snapshot)."""
     current = directory / CURRENT_NAME
+    if not current.exists() and (directory / 'meta.json').is_file():
+        return directory
     try:
         name = current.read_text().strip()
     except FileNotFoundError as err:

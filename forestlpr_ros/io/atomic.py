@@ -42,6 +42,15 @@ def atomic_open(path: str | os.PathLike) -> Iterator[BinaryIO]:
         raise
 
 
+def temp_dir(parent: str | os.PathLike, prefix: str) -> Path:
+    """A fresh ``<prefix>XXXX.tmp`` folder in ``parent`` with the usual folder mode
+    (0777 & ~umask, not mkdtemp's 0700), for folders that are filled and then renamed into
+    place where other users read them."""
+    path = Path(tempfile.mkdtemp(prefix=prefix, suffix='.tmp', dir=parent))
+    os.chmod(path, 0o777 & ~_UMASK)
+    return path
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     with atomic_open(path) as handle:
         handle.write(data)

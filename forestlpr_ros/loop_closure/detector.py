@@ -10,7 +10,9 @@ voxel-downsampled geometry that later verifications of it need.
 Multi-session: :meth:`LoopClosureDetector.load_database` loads the database of an earlier
 mapping run (same descriptor identity) and starts a new run id; live submaps are then
 matched against the old run (no time exclusion across runs) and the new one (with the
-exclusion window) while they are added.
+exclusion window) while they are added. :meth:`LoopClosureDetector.start_run` begins a new
+run without forgetting anything (a bag played again, a clock reset). Each closure carries
+the run ids of both submaps.
 """
 
 from __future__ import annotations
@@ -145,6 +147,13 @@ class LoopClosureDetector:
         self.last_decision = None
         self.last_verification = None
 
+    def start_run(self) -> int:
+        """Later submaps form a new run (mapping session), matched against every earlier one
+        without time exclusion; returns its id. Stamps may start over in it."""
+        self.run_id = max([*self._database.run_ids, self.run_id]) + 1
+        self.policy.reset()
+        return self.run_id
+
     def save_database(self, directory: str | os.PathLike) -> Path:
         """Save the database atomically (see :meth:`PlaceDatabase.save`)."""
         return self._database.save(directory)
@@ -222,11 +231,13 @@ class LoopClosureDetector:
                         continue
                     verification = self.verifier.verify(geometry, stored)
                     if verification.accepted:
-                        closures.append(_closure(query_id, stamp_ns, candidate, verification))
+                        closures.append(
+                            _closure(query_id, stamp_ns, self.run_id, candidate, verification)
+                        )
                         break
                 tick = lap('verify', tick)
             else:
-                closures.append(_closure(query_id, stamp_ns, best, None))
+                closures.append(_closure(query_id, stamp_ns, self.run_id, best, None))
             if closures:
                 self.policy.record_published(stamp_ns)
         added = self._database.add(descriptor, stamp_ns, self.run_id, pose, points=geometry.points)
@@ -296,8 +307,13 @@ def _check_sections(stored: ForestLPRConfig, config: ForestLPRConfig) -> None:
 
 
 def _closure(
-    query_id: int, stamp_ns: int, match: Any, verification: VerificationResult | None
+    query_id: int,
+    stamp_ns: int,
+    run_id: int,
+    match: Any,
+    verification: VerificationResult | None,
 ) -> LoopClosure:
+    runs = {'query_run_id': int(run_id), 'match_run_id': int(match.run_id)}
     if verification is None:
         return LoopClosure(
             query_id=query_id,
@@ -311,6 +327,7 @@ def _closure(
             transform=np.eye(4),
             covariance=np.eye(6) * 1e6,
             yaw_rad=0.0,
+            **runs,
         )
     return LoopClosure(
         query_id=query_id,
@@ -324,4 +341,5 @@ def _closure(
         transform=verification.transform,
         covariance=verification.covariance,
         yaw_rad=verification.yaw_rad,
+        **runs,
     )

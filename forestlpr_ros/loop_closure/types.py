@@ -20,7 +20,9 @@ class LoopClosure:
     transform, order x, y, z, roll, pitch, yaw (ROS PoseWithCovariance), m^2 / rad^2, for a
     small perturbation on the left. ``fitness``: fraction of query points with a match
     point within half the ICP correspondence distance; ``rmse``: their RMS distance (m).
-    ``yaw_rad``: the yaw of ``transform``.
+    ``yaw_rad``: the yaw of ``transform``. ``query_run_id`` / ``match_run_id``: the database
+    runs (mapping sessions) of the two submaps; they differ for a closure against an earlier
+    session, whose stamps a SLAM back end of the current session cannot resolve.
     """
 
     query_id: int
@@ -34,6 +36,12 @@ class LoopClosure:
     transform: np.ndarray
     covariance: np.ndarray
     yaw_rad: float
+    query_run_id: int = 0
+    match_run_id: int = 0
+
+    @property
+    def same_run(self) -> bool:
+        return int(self.query_run_id) == int(self.match_run_id)
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-friendly copy (matrices as nested lists, inf rmse as None)."""
@@ -49,4 +57,6 @@ class LoopClosure:
             'transform': np.asarray(self.transform, dtype=float).tolist(),
             'covariance': np.asarray(self.covariance, dtype=float).tolist(),
             'yaw_rad': float(self.yaw_rad),
+            'query_run_id': int(self.query_run_id),
+            'match_run_id': int(self.match_run_id),
         }

@@ -7,14 +7,17 @@ per closure, ``data = [newer_stamp_s, older_stamp_s]``: the query submap's heade
 the matched older submap's header stamp, in float seconds (``sec + nanosec * 1e-9``). Remap
 it to ``/lio_loop/loop_closure_detection`` to feed LIO-SAM, which looks both keyframes up by
 time and runs its own ICP. ``layout`` is empty (LIO-SAM reads ``data[0]`` and ``data[1]``).
+Only closures LIO-SAM can resolve go there (:func:`lio_sam_accepts`): both submaps of the
+current session and the newer stamp strictly after the older. A closure against an earlier
+session (a loaded database, a bag played again) is only in ``loop_closures``.
 
 ``loop_closures`` — std_msgs/Float64MultiArray, the rich record. One message per processed
 submap that produced closures; each closure is one row of ``LOOP_CLOSURE_FIELDS`` float64
 values (row-major):
 
-- ``layout.dim[0]``: label ``'closure'``, size = number of rows n, stride = n * 54;
-- ``layout.dim[1]``: label ``'forestlpr_loop_closure_v1'`` (the layout's name and version),
-  size = stride = 54; ``layout.data_offset = 0``.
+- ``layout.dim[0]``: label ``'closure'``, size = number of rows n, stride = n * 56;
+- ``layout.dim[1]``: label ``'forestlpr_loop_closure_v2'`` (the layout's name and version),
+  size = stride = 56; ``layout.data_offset = 0``.
 
 Columns of a row (all float64; ids and stamp parts are exact integers, float64 holds them
 exactly up to 2**53):
@@ -35,7 +38,12 @@ col   name                   meaning
 14-17 qx, qy, qz, qw         rotation of T_match_query (unit quaternion)
 18-53 covariance             6x6 row-major covariance of the relative pose, in the order of
                              geometry_msgs/PoseWithCovariance: (x, y, z, rot X, rot Y, rot Z)
+54    query_session          session (database run id) of the query submap
+55    match_session          session of the matched submap (differs: an earlier session)
 ====  =====================  ============================================================
+
+Version 2 added the two session columns after version 1's 54; ``decode_loop_closures`` reads
+both versions (sessions None for version 1).
 
 T_match_query is the pose of the query submap in the matched submap's frame: it maps a
 point from the query submap frame into the matched one (``p_match = T @ p_query``).
@@ -47,7 +55,8 @@ verified, orange: not verified), namespace ``submaps`` the positions of the subm
 poses are known (from ``odom``).
 
 ``/diagnostics`` — diagnostic_msgs/DiagnosticArray, one status ``lpr_node: loop closure``
-whose key/values carry queue depth, drops, bad messages, per-stage latency, database size.
+whose key/values carry queue depth, drops, bad messages, per-stage latency, database size,
+the current session and the closures against earlier sessions.
 """
 
 from __future__ import annotations
@@ -66,7 +75,8 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from forestlpr_ros.errors import ForestLPRError
 
-LAYOUT_NAME = 'forestlpr_loop_closure_v1'
+LAYOUT_NAME = 'forestlpr_loop_closure_v2'
+LAYOUT_NAME_V1 = 'forestlpr_loop_closure_v1'
 
 LOOP_CLOSURE_FIELDS: tuple[str, ...] = (
     'query_id',
@@ -88,8 +98,11 @@ LOOP_CLOSURE_FIELDS: tuple[str, ...] = (
     'qz',
     'qw',
     *(f'cov_{row}{col}' for row in range(6) for col in range(6)),
+    'query_session',
+    'match_session',
 )
-ROW_SIZE = len(LOOP_CLOSURE_FIELDS)  # 54
+ROW_SIZE = len(LOOP_CLOSURE_FIELDS)  # 56
+ROW_SIZE_V1 = 54
 
 NS_PER_S = 1_000_000_000
 
@@ -108,6 +121,8 @@ class DecodedLoopClosure(NamedTuple):
     yaw_rad: float
     transform: np.ndarray  # (4, 4) float64, T_match_query
     covariance: np.ndarray  # (6, 6) float64
+    query_session: int | None = None  # None: a version 1 record
+    match_session: int | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -137,11 +152,17 @@ def ns_to_s(stamp_ns: int) -> float:
 # loop closures
 
 
+def lio_sam_accepts(closure: Any) -> bool:
+    """Whether LIO-SAM can use the closure: both submaps are keyframes of the current session
+    (LIO-SAM looks stamps up among its own) and the query is strictly newer than the match."""
+    same_session = int(closure.query_run_id) == int(closure.match_run_id)
+    return same_session and int(closure.query_stamp_ns) > int(closure.match_stamp_ns)
+
+
 def lio_sam_message(closure: Any) -> Float64MultiArray:
-    """``[newer_stamp_s, older_stamp_s]`` for LIO-SAM's ``lio_loop/loop_closure_detection``."""
+    """``[newer_stamp_s, older_stamp_s]`` (query, match) for LIO-SAM's
+    ``lio_loop/loop_closure_detection``; publish only what :func:`lio_sam_accepts`."""
     newer, older = int(closure.query_stamp_ns), int(closure.match_stamp_ns)
-    if newer < older:  # the query is the new submap; keep LIO-SAM's order even if not
-        newer, older = older, newer
     return Float64MultiArray(data=[ns_to_s(newer), ns_to_s(older)])
 
 
@@ -169,6 +190,8 @@ def _closure_row(closure: Any) -> list[float]:
         *(float(v) for v in transform[:3, 3]),
         *(float(v) for v in quat),
         *(float(v) for v in covariance.reshape(-1)),
+        float(closure.query_run_id),
+        float(closure.match_run_id),
     ]
 
 
@@ -188,19 +211,23 @@ def loop_closures_message(closures: Sequence[Any]) -> Float64MultiArray:
 
 
 def decode_loop_closures(msg: Any) -> list[DecodedLoopClosure]:
-    """A ``loop_closures`` message -> its rows; a foreign layout raises ForestLPRError."""
+    """A ``loop_closures`` message (version 2 or 1) -> its rows; a foreign layout raises
+    ForestLPRError."""
     dims = list(msg.layout.dim)
-    if len(dims) != 2 or dims[1].label != LAYOUT_NAME or dims[1].size != ROW_SIZE:
+    sizes = {LAYOUT_NAME: ROW_SIZE, LAYOUT_NAME_V1: ROW_SIZE_V1}
+    if len(dims) != 2 or sizes.get(dims[1].label) != dims[1].size:
         labels = [d.label for d in dims]
         raise ForestLPRError(f'not a {LAYOUT_NAME} message: layout labels {labels!r}')
+    row_size = int(dims[1].size)
     rows = int(dims[0].size)
     data = np.asarray(msg.data, dtype=np.float64)[msg.layout.data_offset :]
-    if data.size != rows * ROW_SIZE:
+    if data.size != rows * row_size:
         raise ForestLPRError(
-            f'{LAYOUT_NAME}: {data.size!r} values for {rows!r} rows of {ROW_SIZE}'
+            f'{dims[1].label}: {data.size!r} values for {rows!r} rows of {row_size}'
         )
     out = []
-    for row in data.reshape(rows, ROW_SIZE):
+    for row in data.reshape(rows, row_size):
+        sessions = (int(row[54]), int(row[55])) if row_size == ROW_SIZE else (None, None)
         transform = np.eye(4)
         transform[:3, :3] = Rotation.from_quat(row[14:18]).as_matrix()
         transform[:3, 3] = row[11:14]
@@ -216,7 +243,9 @@ def decode_loop_closures(msg: Any) -> list[DecodedLoopClosure]:
                 rmse=float(row[9]),
                 yaw_rad=float(row[10]),
                 transform=transform,
-                covariance=row[18:].reshape(6, 6).copy(),
+                covariance=row[18:54].reshape(6, 6).copy(),
+                query_session=sessions[0],
+                match_session=sessions[1],
             )
         )
     return out

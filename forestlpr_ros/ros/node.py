@@ -15,11 +15,23 @@ Publishes (layouts in forestlpr_ros.ros.messages): ``loop_closure_detection``
 ``loop_closure_markers`` (visualization_msgs/MarkerArray) and ``/diagnostics``.
 Services: ``~/save_database`` and ``~/reset`` (std_srvs/Trigger).
 Parameters: every configuration field under its dotted name (forestlpr_ros.ros.params), plus
-``config_file`` (a forestlpr YAML read first).
+``config_file`` (a forestlpr YAML read first). They are all checked before torch and the
+model are loaded, so a bad value ends the process within a second or two, with one line.
+
+Sessions: every database entry belongs to a session (the database's run id). A database
+loaded from ``node.database_path`` holds earlier sessions and the live submaps form a new
+one; a submap stamped more than ``node.session_jump_s`` before the previous one (a bag
+played again, a clock reset) starts another. LIO-SAM only knows the keyframes of its own
+session, so ``loop_closure_detection`` carries only closures within the current session with
+the newer stamp after the older; closures against earlier sessions are in
+``loop_closures`` (with both session ids) and counted in the diagnostics.
+
+Saved maps: ``~/reset`` clears the database in memory only; the first save after it keeps
+the snapshot on disk as a backup folder (logged), so no reset destroys a map.
 
 Run: ``lpr_node --ros-args --params-file config/lpr_node.yaml`` (or
 ``ros2 run forestlpr_ros lpr_node`` after colcon build); set
-FASTRTPS_DEFAULT_PROFILES_FILE=config/fastdds.xml for large submaps (DESIGN.md §4).
+FASTRTPS_DEFAULT_PROFILES_FILE=config/fastdds.xml for large submaps (see the README).
 """
 
 from __future__ import annotations
@@ -29,6 +41,7 @@ import collections
 import dataclasses
 import math
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -38,12 +51,13 @@ import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
 from forestlpr_ros import __version__
-from forestlpr_ros.config import ForestLPRConfig, NodeConfig, load_config
+from forestlpr_ros.config import ForestLPRConfig, NodeConfig, load_config, with_overrides
 from forestlpr_ros.errors import BadConfig, BadPointCloud, ForestLPRError
 from forestlpr_ros.ros import messages, params, qos
 
@@ -228,19 +242,21 @@ class LprNode(Node):
 
     def __init__(self, node_name: str = 'lpr_node', **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
-        self.get_logger().info(f'forestlpr_ros {__version__} starting')
         self._lock = threading.Lock()  # guards the detector (worker, services, timers)
         self._counter_lock = threading.Lock()
         self.counters = collections.Counter()
         self.last_bad_reason = ''
         self._latency = LatencyWindow()
-        self._positions: dict[int, np.ndarray] = {}  # stamp_ns -> world position (3,)
+        self._positions: dict[int, np.ndarray] = {}  # database id -> world position (3,)
         self._marker_pairs: list[tuple[np.ndarray, np.ndarray, bool]] = []
         self._marker_frame = 'map'
         self._unsaved = False
+        self._reset_since_save = False
         self._stopping = threading.Event()
 
-        self.config, self.detector = self._configure()
+        start = self._check_start_values()
+        self.get_logger().info(f'forestlpr_ros {__version__} starting')
+        self.config, self.detector = self._configure(*start)
         node_config = self.config.node
         self._poses = PoseBuffer()
         self._queue = BoundedQueue(node_config.queue_size)
@@ -248,12 +264,10 @@ class LprNode(Node):
         self._database_path = (
             Path(node_config.database_path) if node_config.database_path else None
         )
-        if self._database_path is not None and self._database_path.exists():
-            self.detector.load_database(self._database_path)
-            self.get_logger().info(
-                f'loaded database {str(self._database_path)!r} ({self._database_size()} submaps)'
-            )
+        if self._database_path is not None and _holds_database(self._database_path):
+            self._load_database(self._database_path)
 
+        self.add_pre_set_parameters_callback(params.as_declared_types)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self.lio_sam_pub = self.create_publisher(
@@ -291,10 +305,11 @@ class LprNode(Node):
 
         # Subscriptions last: once they exist the node is ready.
         inputs = MutuallyExclusiveCallbackGroup()
+        self.odom_sub = None
         if node_config.odom_topic:
             from nav_msgs.msg import Odometry
 
-            self.create_subscription(
+            self.odom_sub = self.create_subscription(
                 Odometry, node_config.odom_topic, self._on_odom, qos.odom_qos(),
                 callback_group=inputs,
             )  # fmt: skip
@@ -304,16 +319,52 @@ class LprNode(Node):
             PointCloud2, node_config.submap_topic, self._on_submap, qos.submap_qos(node_config),
             callback_group=inputs,
         )  # fmt: skip
+        odom = self.odom_sub.topic_name if self.odom_sub is not None else 'off'
         self.get_logger().info(
             f'ready: {self.submap_sub.topic_name!r} ({node_config.reliability}), '
-            f'odom {node_config.odom_topic or "off"!r}, database '
-            f'{str(self._database_path) if self._database_path else "in memory"!r}'
+            f'odom {odom!r}, database '
+            f'{str(self._database_path) if self._database_path else "in memory"!r}, '
+            f'session {self.detector.run_id}'
         )
 
     # -- configuration -----------------------------------------------------------------------
 
-    def _configure(self) -> tuple[ForestLPRConfig, Any]:
-        """Parameters -> configuration -> detector.
+    def _check_start_values(self) -> tuple[str, ForestLPRConfig | None, NodeConfig, dict]:
+        """Every value given at start checked, before anything slow is imported.
+
+        Types (an integer for a double is that double), choices, ranges and unknown names of
+        all parameters, the whole node section (which does not depend on the checkpoint),
+        ``config_file`` and the checkpoint file's existence. Returns (config_file, its
+        configuration or None, the node section, the checked values by name).
+        """
+        given = params.start_values(self)
+        config_file = given.get(params.CONFIG_FILE_PARAMETER, '')
+        if not isinstance(config_file, str):
+            raise BadConfig(f'{params.CONFIG_FILE_PARAMETER} must be a path, got {config_file!r}')
+        values = params.checked_start_values(given)
+        base = load_config(config_file) if config_file else None
+        node_defaults = base.node if base is not None else NodeConfig()
+        node_values = {
+            name.removeprefix('node.'): value
+            for name, value in values.items()
+            if name.startswith('node.')
+        }
+        node_config = with_overrides(node_defaults, node_values)
+        if node_config.checkpoint and not Path(node_config.checkpoint).is_file():
+            raise BadConfig(f'node.checkpoint {node_config.checkpoint!r}: no such file')
+        database_path = Path(node_config.database_path) if node_config.database_path else None
+        if database_path is not None and database_path.exists() and not database_path.is_dir():
+            raise BadConfig(f'node.database_path {str(database_path)!r} is not a folder')
+        return config_file, base, node_config, values
+
+    def _configure(
+        self,
+        config_file: str,
+        base: ForestLPRConfig | None,
+        node_config: NodeConfig,
+        values: dict[str, Any],
+    ) -> tuple[ForestLPRConfig, Any]:
+        """Checked start values -> configuration -> detector.
 
         Defaults come from the checkpoint, which carries the configuration it was trained and
         tuned with (its BEV and model sections are what the weights expect; its policy
@@ -326,23 +377,25 @@ class LprNode(Node):
         from forestlpr_ros.loop_closure.detector import LoopClosureDetector
         from forestlpr_ros.model.checkpoint import default_checkpoint_path, load_checkpoint
 
-        config_file = self.declare_parameter(
+        self.declare_parameter(
             params.CONFIG_FILE_PARAMETER,
-            '',
+            config_file,
             ParameterDescriptor(
                 description='forestlpr YAML configuration (the CLI schema) read before the '
                 'ROS parameters; bev and model always come from the checkpoint (empty: the '
                 "checkpoint's configuration)",
                 read_only=True,
             ),
-        ).value
-        base = load_config(config_file) if config_file else None
+            ignore_override=True,
+        )
         node_defaults = base.node if base is not None else NodeConfig()
-        checkpoint = self.declare_parameter(
+        checkpoint = node_config.checkpoint
+        self.declare_parameter(
             'node.checkpoint',
-            node_defaults.checkpoint,
+            checkpoint,
             params.parameter_descriptor('node.checkpoint', node_defaults.checkpoint),
-        ).value
+            ignore_override=True,
+        )
         checkpoint_path = Path(checkpoint) if checkpoint else default_checkpoint_path()
         loaded = load_checkpoint(checkpoint_path)
         trained = loaded.config
@@ -361,7 +414,7 @@ class LprNode(Node):
             verification=source.verification,
             node=dataclasses.replace(node_defaults, checkpoint=checkpoint),
         )
-        params.declare_config_parameters(self, defaults, skip={'node.checkpoint'})
+        params.declare_config_parameters(self, defaults, skip={'node.checkpoint'}, values=values)
         config = params.config_from_parameters(self, defaults)
         detector = LoopClosureDetector(config, checkpoint=loaded)
         self.get_logger().info(
@@ -480,7 +533,9 @@ class LprNode(Node):
         with self._lock:
             if self._stopping.is_set() and self._queue.closed:
                 return
+            self._start_session_on_time_jump(item.stamp_ns)
             closures = self.detector.process(item.points, item.stamp_ns, pose=pose)
+            query_id = self._database_size() - 1
             timings = dict(getattr(self.detector, 'last_timings_ms', {}) or {})
             self._unsaved = True
         now = time.monotonic()
@@ -489,23 +544,50 @@ class LprNode(Node):
         for stage, value in timings.items():
             self._latency.add(stage, value)
         if pose is not None:
-            self._positions[item.stamp_ns] = pose[:3, 3].copy()
+            self._positions[query_id] = pose[:3, 3].copy()
         if not closures:
             return
         self._count('closures', len(closures))
         for closure in closures:
-            self.lio_sam_pub.publish(messages.lio_sam_message(closure))
+            for_lio_sam = messages.lio_sam_accepts(closure)
+            if for_lio_sam:
+                self.lio_sam_pub.publish(messages.lio_sam_message(closure))
+                self._count('lio_sam_closures')
+            if closure.query_run_id != closure.match_run_id:
+                self._count('cross_session_closures')
+                target = f'session {closure.match_run_id}, loop_closures only'
+            elif not for_lio_sam:
+                target = 'not newer than its match, loop_closures only'
+            else:
+                target = 'same session'
             self.get_logger().info(
                 f'loop closure {closure.query_stamp_ns / NS_PER_S:.3f} s -> '
                 f'{closure.match_stamp_ns / NS_PER_S:.3f} s (ids {closure.query_id} -> '
                 f'{closure.match_id}, distance {closure.distance:.3f}, '
-                f'{"verified" if closure.verified else "not verified"})'
+                f'{"verified" if closure.verified else "not verified"}, {target})'
             )
         self.closures_pub.publish(messages.loop_closures_message(closures))
         self._publish_markers(closures)
 
+    def _start_session_on_time_jump(self, stamp_ns: int) -> None:
+        """A submap stamped more than ``node.session_jump_s`` before the previous one of the
+        session (a bag played again, a clock reset) begins a new session instead of being
+        rejected as out of order. Called with the detector locked."""
+        previous_ns = self.detector.database.last_stamp_ns(self.detector.run_id)
+        jump_ns = int(round(self.config.node.session_jump_s * NS_PER_S))
+        if previous_ns is None or stamp_ns >= previous_ns - jump_ns:
+            return
+        session = self.detector.start_run()
+        self._count('sessions_started')
+        self.get_logger().warning(
+            f'time jumped back {(previous_ns - stamp_ns) / NS_PER_S:.1f} s (submap at '
+            f'{stamp_ns / NS_PER_S:.3f} s after one at {previous_ns / NS_PER_S:.3f} s: a bag '
+            f'played again or a clock reset): session {session} starts; closures against '
+            'earlier sessions go to loop_closures only'
+        )
+
     def _match_position(self, closure: Any) -> np.ndarray | None:
-        position = self._positions.get(int(closure.match_stamp_ns))
+        position = self._positions.get(int(closure.match_id))
         if position is not None:
             return position
         pose_of = getattr(self.detector.database, 'pose', None)
@@ -521,7 +603,7 @@ class LprNode(Node):
     def _publish_markers(self, closures: list[Any]) -> None:
         added = False
         for closure in closures:
-            query = self._positions.get(int(closure.query_stamp_ns))
+            query = self._positions.get(int(closure.query_id))
             match = self._match_position(closure)
             if query is not None and match is not None:
                 self._marker_pairs.append((query, match, bool(closure.verified)))
@@ -557,6 +639,10 @@ class LprNode(Node):
             'bad_messages': counters.get('bad_messages', 0),
             'errors': counters.get('errors', 0),
             'closures': counters.get('closures', 0),
+            'lio_sam_closures': counters.get('lio_sam_closures', 0),
+            'cross_session_closures': counters.get('cross_session_closures', 0),
+            'session': self.detector.run_id,
+            'sessions_started': counters.get('sessions_started', 0),
             'database_size': self._database_size(),
             'last_bad_reason': self.last_bad_reason,
         }
@@ -588,15 +674,34 @@ class LprNode(Node):
             )
         )
 
+    def _load_database(self, path: Path) -> None:
+        from forestlpr_ros.database.place_db import backups
+
+        database = self.detector.load_database(path)
+        kept = backups(path)
+        self.get_logger().info(
+            f'loaded database {str(path)!r} ({len(database)} submaps of sessions '
+            f'{database.run_ids}); live submaps are session {self.detector.run_id}'
+            + (f'; backups: {[str(b) for b in kept]}' if kept else '')
+        )
+
     def save_database(self) -> str:
-        """Save to node.database_path (atomic); returns a one-line summary."""
+        """Save to node.database_path (atomic); returns a one-line summary. The first save
+        after a reset first keeps the snapshot on disk as a backup folder."""
+        from forestlpr_ros.database.place_db import keep_backup
+
         if self._database_path is None:
             raise BadConfig('node.database_path is empty: nowhere to save the database')
         with self._lock:
+            backup = keep_backup(self._database_path) if self._reset_since_save else None
             self.detector.save_database(self._database_path)
             self._unsaved = False
+            self._reset_since_save = False
             size = self._database_size()
-        return f'saved {size} submaps to {str(self._database_path)!r}'
+        summary = f'saved {size} submaps to {str(self._database_path)!r}'
+        if backup is not None:
+            summary += f'; the map saved before the reset is kept in {str(backup)!r}'
+        return summary
 
     def _autosave(self) -> None:
         if self._unsaved and self._database_path is not None:
@@ -620,8 +725,14 @@ class LprNode(Node):
             self._positions.clear()
             self._marker_pairs.clear()
             self._unsaved = True
+            self._reset_since_save = True
         response.success = True
-        response.message = f'database cleared ({dropped} queued submaps discarded)'
+        response.message = f'database cleared in memory ({dropped} queued submaps discarded)'
+        if self._database_path is not None:
+            response.message += (
+                f'; the map saved in {str(self._database_path)!r} is untouched and the next '
+                'save keeps it as a backup'
+            )
         self.get_logger().info(response.message)
         return response
 
@@ -638,14 +749,25 @@ class LprNode(Node):
                 self.get_logger().error(f'final database save failed: {err}')
 
 
+def _holds_database(path: Path) -> bool:
+    """Whether ``path`` has anything to load: an empty or missing folder is a new database."""
+    return path.is_dir() and any(path.iterdir())
+
+
 def main(args: list[str] | None = None) -> None:
     """Console script ``lpr_node``: init, spin a MultiThreadedExecutor, shut down cleanly.
 
     SIGINT and SIGTERM end the spin through our own handlers rather than rclpy's, so the
     context is still valid while the node stops its worker, saves the database and logs it
-    (to /rosout too); then the node is destroyed and rclpy shut down.
+    (to /rosout too); then the node is destroyed and rclpy shut down. Anything wrong with
+    the arguments or parameters ends it with one line and exit status 1.
     """
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as err:  # a bad --ros-args (a missing params file, a malformed rule)
+        first_line = str(err).strip().splitlines()[0] if str(err).strip() else repr(err)
+        print(f'lpr_node: cannot start: {first_line}', file=sys.stderr)
+        raise SystemExit(1) from None
     node = None
     failed = False
     stop = threading.Event()
@@ -666,7 +788,7 @@ def main(args: list[str] | None = None) -> None:
             node.get_logger().info('shutdown requested')
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except ForestLPRError as err:
+    except (ForestLPRError, ParameterException) as err:
         failed = True
         rclpy.logging.get_logger('lpr_node').fatal(f'cannot start: {err}')
     finally:

@@ -9,11 +9,18 @@ configuration has one, and ``read_only`` for what is baked into the model or the
 set at start (``--ros-args --params-file config/lpr_node.yaml`` or ``-p name:=value``) but not
 changed while running. The others (candidate policy, verification, search) can be changed with
 ``ros2 param set``; a change is validated against the configuration's own checks first.
+
+Values are taken as a YAML user writes them: an integer for a double parameter
+(``exclude_recent_s: 30``, ``ros2 param set ... 30``) is that double, and a whole double for an
+integer one is that integer. The values given at start are read and checked (type, choices,
+range, unknown names) before anything slow is imported (:func:`checked_start_values`).
 """
 
 from __future__ import annotations
 
+import array
 import dataclasses
+import difflib
 import typing
 from collections.abc import Iterable
 from typing import Any, Literal
@@ -24,12 +31,19 @@ from rcl_interfaces.msg import (
     ParameterDescriptor,
     ParameterType,
 )
+from rclpy.parameter import Parameter
 
-from forestlpr_ros.config import ForestLPRConfig, flatten, with_overrides
+from forestlpr_ros.config import ForestLPRConfig, coerce_value, flatten, with_overrides
+from forestlpr_ros.errors import BadConfig
 
 # Extra (non-config) parameter: a forestlpr YAML (the CLI's schema) read before the ROS
 # parameters, which then override it field by field.
 CONFIG_FILE_PARAMETER = 'config_file'
+
+# Names under these prefixes are configuration fields; an unknown one is a typo.
+SECTION_PREFIXES: tuple[str, ...] = tuple(
+    f'{section.name}.' for section in dataclasses.fields(ForestLPRConfig)
+)
 
 # Sections / fields that cannot change after start: they define the descriptor (and so the
 # database contents) or the node's wiring.
@@ -118,6 +132,7 @@ RANGES: dict[str, tuple[float, float]] = {
     'node.max_points': (1, 1_000_000_000),
     'node.odom_tolerance_s': (0.0, 3600.0),
     'node.diagnostics_period_s': (0.05, 3600.0),
+    'node.session_jump_s': (0.0, 1e9),
 }
 
 DESCRIPTIONS: dict[str, str] = {
@@ -200,6 +215,8 @@ DESCRIPTIONS: dict[str, str] = {
     'node.odom_tolerance_s': 'largest stamp difference between a submap and its odometry (s)',
     'node.diagnostics_period_s': 'period of /diagnostics messages (s)',
     'node.marker_frame': 'frame of the markers (empty: the odometry frame, else "map")',
+    'node.session_jump_s': 'a submap stamped more than this before the previous one starts a '
+    'new session (a bag played again, a clock reset) instead of being rejected (s)',
 }
 
 
@@ -273,12 +290,56 @@ def _ros_value(value: Any) -> Any:
     return list(value) if isinstance(value, tuple) else value
 
 
+def start_values(node: Any) -> dict[str, Any]:
+    """The parameter values given to ``node`` at start (params files, ``-p``), by name.
+
+    rclpy keeps them in the node's ``_parameter_overrides`` and only applies them when a
+    parameter is declared, by then with a type error for ``30`` given for a double.
+    """
+    overrides = getattr(node, '_parameter_overrides', None) or {}
+    return {name: parameter.value for name, parameter in overrides.items()}
+
+
+def check_value(name: str, value: Any, annotation: Any) -> Any:
+    """One configuration parameter's value as its field's type, inside its range; BadConfig
+    naming the parameter otherwise."""
+    if isinstance(value, (tuple, array.array)):  # rclpy gives integer arrays as array.array
+        value = list(value)
+    checked = coerce_value(value, annotation, name)
+    if name in RANGES and isinstance(checked, (int, float)) and not isinstance(checked, bool):
+        low, high = RANGES[name]
+        if not low <= checked <= high:
+            raise BadConfig(f'{name} must be in [{low:g}, {high:g}], got {value!r}')
+    return checked
+
+
+def checked_start_values(values: dict[str, Any]) -> dict[str, Any]:
+    """The configuration parameters among ``values`` (name -> value), each checked and
+    coerced by :func:`check_value`. A name under a configuration section that is no field is
+    a BadConfig (a typo must not be ignored); other names (``use_sim_time``, ...) are left
+    out."""
+    annotations = _field_annotations()
+    checked = {}
+    for name, value in values.items():
+        if name in annotations:
+            checked[name] = check_value(name, value, annotations[name])
+        elif name.startswith(SECTION_PREFIXES):
+            near = difflib.get_close_matches(name, list(annotations), n=1)
+            hint = f'; did you mean {near[0]!r}?' if near else ''
+            raise BadConfig(f'unknown parameter {name!r}{hint}')
+    return checked
+
+
 def declare_config_parameters(
-    node: Any, defaults: ForestLPRConfig, *, skip: Iterable[str] = ()
+    node: Any,
+    defaults: ForestLPRConfig,
+    *,
+    skip: Iterable[str] = (),
+    values: dict[str, Any] | None = None,
 ) -> list[str]:
     """Declare one parameter per field of ``defaults`` on ``node`` (but ``skip``); returns
-    the names. Values given at start (params file, ``-p``) override the defaults, as ROS
-    does.
+    the names. ``values`` (from :func:`checked_start_values`) override the defaults; without
+    them rclpy applies the raw start values itself, as ROS does.
     """
     annotations = _field_annotations()
     skip = set(skip)
@@ -287,9 +348,34 @@ def declare_config_parameters(
         if name in skip:
             continue
         descriptor = parameter_descriptor(name, value, annotations.get(name))
-        node.declare_parameter(name, _ros_value(value), descriptor)
+        if values is None:
+            node.declare_parameter(name, _ros_value(value), descriptor)
+        else:
+            start = values.get(name, value)
+            node.declare_parameter(name, _ros_value(start), descriptor, ignore_override=True)
         names.append(name)
     return names
+
+
+def as_declared_types(parameters: list[Parameter]) -> list[Parameter]:
+    """A pre-set-parameters callback: an integer set on a double configuration parameter
+    becomes that double (``ros2 param set /lpr_node policy.min_spacing_s 5``), a whole double
+    on an integer one that integer; anything else passes unchanged to the type check."""
+    annotations = _field_annotations()
+    out = []
+    for parameter in parameters:
+        annotation = annotations.get(parameter.name)
+        value = parameter.value
+        if annotation is float and parameter.type_ == Parameter.Type.INTEGER:
+            parameter = Parameter(parameter.name, Parameter.Type.DOUBLE, float(value))
+        elif (
+            annotation is int
+            and parameter.type_ == Parameter.Type.DOUBLE
+            and float(value).is_integer()
+        ):
+            parameter = Parameter(parameter.name, Parameter.Type.INTEGER, int(value))
+        out.append(parameter)
+    return out
 
 
 def config_from_parameters(node: Any, base: ForestLPRConfig) -> ForestLPRConfig:
