@@ -68,9 +68,10 @@ def test_lio_sam_accepts_only_newer_closures_of_one_session():
     newer_match = _closure(match_stamp_ns=1_700_000_200_000_000_000)
     assert not messages.lio_sam_accepts(newer_match)
     # the message itself keeps (query, match) and never swaps them
-    assert messages.lio_sam_message(newer_match).data[1] > messages.lio_sam_message(
-        newer_match
-    ).data[0]
+    assert (
+        messages.lio_sam_message(newer_match).data[1]
+        > messages.lio_sam_message(newer_match).data[0]
+    )
 
 
 def test_rich_record_round_trips_through_cdr():

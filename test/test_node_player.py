@@ -134,3 +134,96 @@ def test_message_class_resolves_ros_types():
     assert message_class('sensor_msgs/PointCloud2') is PointCloud2
     with pytest.raises(ImportError):
         message_class('no_such_pkg/msg/Thing')
+
+
+def test_play_remaps_loops_and_publishes_the_bag_clock(tmp_path, ros_context):
+    import time
+
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import PointCloud2
+
+    from forestlpr_ros.ros import qos
+    from forestlpr_ros.ros.messages import time_to_ns
+    from forestlpr_ros.ros.player import play_bag
+
+    stamps, clouds, poses = _sequence(count=3, points=1000)
+    bag = write_sequence_bag(tmp_path / 'seq.bag', stamps, clouds, poses)
+    listener = Node('loop_listener', context=ros_context)
+    remapped, original, clock = [], [], []
+    listener.create_subscription(
+        PointCloud2, '/robot/submap', remapped.append, qos.player_qos('reliable', 10)
+    )
+    listener.create_subscription(
+        PointCloud2, '/submap', original.append, qos.player_qos('reliable', 10)
+    )
+    listener.create_subscription(
+        Clock, '/clock', lambda msg: clock.append(time_to_ns(msg.clock)), qos.clock_qos()
+    )
+    player = Node('loop_player', context=ros_context)
+    executor = SingleThreadedExecutor(context=ros_context)
+    executor.add_node(listener)
+    stop = threading.Event()
+
+    def spin():
+        while not stop.is_set():
+            executor.spin_once(timeout_sec=0.02)
+
+    thread = threading.Thread(target=spin, daemon=True)
+    thread.start()
+    published = []
+    try:
+        stats = play_bag(
+            player,
+            bag,
+            topics=['/submap'],
+            remaps={'/submap': '/robot/submap'},
+            clock_hz=50.0,
+            loop=True,
+            wait_for_subscribers_s=10.0,
+            on_message=lambda topic, stamp: published.append(stamp),
+            should_stop=lambda: len(published) >= 6,  # two passes
+        )
+        deadline = time.monotonic() + 10
+        while len(remapped) < 6 and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        stop.set()
+        thread.join(2)
+        executor.shutdown()
+        listener.destroy_node()
+        player.destroy_node()
+
+    assert stats.passes == 2 and stats.published == {'/submap': 6}
+    assert [time_to_ns(m.header.stamp) for m in remapped] == stamps.tolist() * 2
+    assert original == []  # nothing on the bag's own name
+    assert stats.clock_messages >= 20 and len(clock) >= 10  # ~1 s at 50 Hz
+    first, last = int(stamps[0]), int(stamps[-1])
+    assert all(first <= t <= last + 2_000_000_000 for t in clock), (min(clock), max(clock))
+    backwards = [i for i in range(1, len(clock)) if clock[i] < clock[i - 1]]
+    assert len(backwards) == 1  # the bag time starts over once, at the second pass
+    assert max(clock[: backwards[0]]) >= last - 100_000_000  # the first pass reached its end
+
+
+def test_remap_rules_are_parsed_and_checked(tmp_path, ros_context):
+    from rclpy.node import Node
+
+    from forestlpr_ros.errors import BadConfig, BadDataset
+    from forestlpr_ros.ros.player import parse_remap, play_bag
+
+    assert parse_remap('/submap:=/robot/submap') == ('/submap', '/robot/submap')
+    assert parse_remap('odom:=robot/odom') == ('/odom', 'robot/odom')
+    for bad in ('/submap', ':=/x', '/submap:='):
+        with pytest.raises(BadConfig, match='FROM:=TO'):
+            parse_remap(bad)
+    stamps, clouds, poses = _sequence(2, 100)
+    bag = write_sequence_bag(tmp_path / 'seq.bag', stamps, clouds, poses)
+    node = Node('remap_bad', context=ros_context)
+    try:
+        with pytest.raises(BadDataset, match="'/points'.*remap"):
+            play_bag(node, bag, remaps={'/points': '/x'})
+        with pytest.raises(BadConfig, match='clock'):
+            play_bag(node, bag, clock_hz=-1.0)
+    finally:
+        node.destroy_node()

@@ -8,6 +8,13 @@ import sys
 EPILOG = """examples:
   forestlpr play results/demo/forest.bag
   forestlpr play forest.bag --rate 4 --topics /submap /odom --wait 10
+  forestlpr play forest.bag --clock --remap /submap:=/robot/submap /odom:=/robot/odom --loop
+
+The same with ros2 bag on a full ROS install:
+  ros2 bag play forest.bag --rate 4 --clock --remap /submap:=/robot/submap --loop
+
+--clock publishes /clock from the bag's time (as `ros2 bag play --clock`), for nodes started
+with use_sim_time:=true, whose timers (diagnostics, autosave) otherwise never fire.
 
 For clouds larger than ~1 MB set FASTRTPS_DEFAULT_PROFILES_FILE=config/fastdds.xml in both
 this shell and the subscriber's (`make` exports it).
@@ -26,9 +33,27 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument('bag', metavar='BAG', help='rosbag2 folder (or its .mcap / .db3 file)')
     parser.add_argument(
-        '--rate', type=float, default=1.0, help='playback speed factor (default: 1.0)'
+        '-r', '--rate', type=float, default=1.0, help='playback speed factor (default: 1.0)'
     )
     parser.add_argument('--topics', nargs='+', metavar='TOPIC', help='only these topics')
+    parser.add_argument(
+        '--remap',
+        nargs='+',
+        action='extend',
+        default=[],
+        metavar='FROM:=TO',
+        help='publish bag topic FROM on TO (e.g. /submap:=/robot/submap)',
+    )
+    parser.add_argument(
+        '--clock',
+        type=float,
+        nargs='?',
+        const=40.0,
+        default=0.0,
+        metavar='HZ',
+        help='publish /clock from the bag time, HZ times a second (default 40 when given)',
+    )
+    parser.add_argument('-l', '--loop', action='store_true', help='play the bag again and again')
     parser.add_argument(
         '--reliability',
         choices=['reliable', 'best_effort'],
@@ -60,11 +85,16 @@ def run(args: argparse.Namespace) -> int:
     from rclpy.executors import ExternalShutdownException
     from tqdm import tqdm
 
-    from forestlpr_ros.ros.player import play_bag
+    from forestlpr_ros.ros.player import parse_remap, play_bag
 
+    remaps = dict(parse_remap(item) for item in args.remap)
+    if args.clock < 0:
+        from forestlpr_ros.errors import BadConfig
+
+        raise BadConfig(f'--clock must be > 0 Hz, got {args.clock!r}')
     rclpy.init(args=['--ros-args'])  # our own flags are argparse's, not ROS's
     node = rclpy.create_node('forestlpr_play')
-    total = _bag_message_count(args.bag)
+    total = None if args.loop else _bag_message_count(args.bag)
     bar = tqdm(
         total=total, unit='msg', disable=args.quiet or not sys.stderr.isatty(), file=sys.stderr
     )
@@ -76,6 +106,9 @@ def run(args: argparse.Namespace) -> int:
             topics=args.topics,
             reliability=args.reliability,
             wait_for_subscribers_s=args.wait,
+            remaps=remaps,
+            clock_hz=args.clock,
+            loop=args.loop,
             on_message=lambda topic, stamp_ns: bar.update(1),
             should_stop=lambda: not rclpy.ok(),
         )
@@ -86,10 +119,15 @@ def run(args: argparse.Namespace) -> int:
         bar.close()
         node.destroy_node()
         rclpy.try_shutdown()
-    counts = ', '.join(f'{topic}: {count}' for topic, count in stats.published.items())
+    counts = ', '.join(
+        f'{topic}: {count}' if topic not in remaps else f'{topic} -> {remaps[topic]}: {count}'
+        for topic, count in stats.published.items()
+    )
+    clock = f', {stats.clock_messages} /clock' if args.clock else ''
     print(
         f'published {stats.total} messages in {stats.duration_s:.1f} s '
-        f'(bag {stats.bag_duration_s:.1f} s, rate {args.rate:g}): {counts}'
+        f'(bag {stats.bag_duration_s:.1f} s, rate {args.rate:g}, {stats.passes} passes'
+        f'{clock}): {counts}'
     )
     if stats.skipped_topics:
         print(f'skipped (type not importable): {", ".join(stats.skipped_topics)}')

@@ -1,7 +1,7 @@
 """QoS profiles of lpr_node's topics, in one place so the node, `forestlpr play` and the tests
 agree.
 
-Why submaps are RELIABLE by default (DESIGN.md §4): a submap PointCloud2 is > 1 MB, and with
+Why submaps are RELIABLE by default: a submap PointCloud2 is > 1 MB, and with
 Fast DDS's default settings a best-effort subscriber never receives a message that large (it
 is fragmented and one lost fragment loses the whole sample). A reliable subscriber still
 matches a best-effort publisher's *offer* only if the publisher is reliable too, so a sensor
@@ -90,6 +90,17 @@ def diagnostics_qos() -> QoSProfile:
         history=HistoryPolicy.KEEP_LAST,
         depth=10,
         reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE,
+    )
+
+
+def clock_qos() -> QoSProfile:
+    """/clock as rclcpp's ClockQoS and ``ros2 bag play --clock`` publish it: best effort,
+    depth 1 (rclpy's time source subscribes so)."""
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=1,
+        reliability=ReliabilityPolicy.BEST_EFFORT,
         durability=DurabilityPolicy.VOLATILE,
     )
 
