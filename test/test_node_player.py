@@ -4,12 +4,12 @@ published with the real message types and arrives intact."""
 from __future__ import annotations
 
 import os
-import threading
 
 import numpy as np
 import pytest
 
 from forestlpr_ros.io.bag import write_sequence_bag
+from forestlpr_ros.ros.session import Spinner, wait_until
 
 DOMAIN_ID = 62
 
@@ -43,7 +43,6 @@ def _sequence(count: int = 4, points: int = 20_000):
 
 def test_play_publishes_bag_messages_with_their_types(tmp_path, ros_context):
     from nav_msgs.msg import Odometry
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from sensor_msgs.msg import PointCloud2
 
@@ -62,35 +61,18 @@ def test_play_publishes_bag_messages_with_their_types(tmp_path, ros_context):
     )
     listener.create_subscription(Odometry, '/odom', odom_seen.append, qos.player_qos())
     player = Node('player', context=ros_context)
-    executor = SingleThreadedExecutor(context=ros_context)
-    executor.add_node(listener)
-    stop = threading.Event()
-
-    def spin():
-        while not stop.is_set():
-            executor.spin_once(timeout_sec=0.05)
-
-    thread = threading.Thread(target=spin, daemon=True)
-    thread.start()
     try:
-        published = []
-        stats = play_bag(
-            player,
-            bag,
-            rate=20.0,
-            wait_for_subscribers_s=10.0,
-            on_message=lambda topic, stamp: published.append((topic, stamp)),
-        )
-        deadline = 10.0
-        import time
-
-        start = time.monotonic()
-        while len(clouds_seen) < len(stamps) and time.monotonic() - start < deadline:
-            time.sleep(0.05)
+        with Spinner([listener], context=ros_context):
+            published = []
+            stats = play_bag(
+                player,
+                bag,
+                rate=20.0,
+                wait_for_subscribers_s=10.0,
+                on_message=lambda topic, stamp: published.append((topic, stamp)),
+            )
+            wait_until(lambda: len(clouds_seen) >= len(stamps), 10.0)
     finally:
-        stop.set()
-        thread.join(2)
-        executor.shutdown()
         listener.destroy_node()
         player.destroy_node()
 
@@ -137,9 +119,6 @@ def test_message_class_resolves_ros_types():
 
 
 def test_play_remaps_loops_and_publishes_the_bag_clock(tmp_path, ros_context):
-    import time
-
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import PointCloud2
@@ -162,36 +141,22 @@ def test_play_remaps_loops_and_publishes_the_bag_clock(tmp_path, ros_context):
         Clock, '/clock', lambda msg: clock.append(time_to_ns(msg.clock)), qos.clock_qos()
     )
     player = Node('loop_player', context=ros_context)
-    executor = SingleThreadedExecutor(context=ros_context)
-    executor.add_node(listener)
-    stop = threading.Event()
-
-    def spin():
-        while not stop.is_set():
-            executor.spin_once(timeout_sec=0.02)
-
-    thread = threading.Thread(target=spin, daemon=True)
-    thread.start()
     published = []
     try:
-        stats = play_bag(
-            player,
-            bag,
-            topics=['/submap'],
-            remaps={'/submap': '/robot/submap'},
-            clock_hz=50.0,
-            loop=True,
-            wait_for_subscribers_s=10.0,
-            on_message=lambda topic, stamp: published.append(stamp),
-            should_stop=lambda: len(published) >= 6,  # two passes
-        )
-        deadline = time.monotonic() + 10
-        while len(remapped) < 6 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        with Spinner([listener], context=ros_context):
+            stats = play_bag(
+                player,
+                bag,
+                topics=['/submap'],
+                remaps={'/submap': '/robot/submap'},
+                clock_hz=50.0,
+                loop=True,
+                wait_for_subscribers_s=10.0,
+                on_message=lambda topic, stamp: published.append(stamp),
+                should_stop=lambda: len(published) >= 6,  # two passes
+            )
+            wait_until(lambda: len(remapped) >= 6, 10.0)
     finally:
-        stop.set()
-        thread.join(2)
-        executor.shutdown()
         listener.destroy_node()
         player.destroy_node()
 
