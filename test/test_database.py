@@ -354,3 +354,56 @@ def test_atomic_writes_get_the_usual_file_mode(tmp_path) -> None:
     atomic_write_text(tmp_path / 'a.json', '{}')
     expected = 0o666 & ~atomic._UMASK
     assert stat.S_IMODE((tmp_path / 'a.json').stat().st_mode) == expected
+
+
+def test_saving_an_empty_database_keeps_the_map_as_a_backup(tmp_path):
+    import stat
+
+    from forestlpr_ros.database.place_db import backups, keep_backup, stored_count
+    from forestlpr_ros.io import atomic
+
+    directory = tmp_path / 'db'
+    database, rows = filled(count=7)
+    first = database.save(directory)
+    assert stat.S_IMODE(first.stat().st_mode) == 0o777 & ~atomic._UMASK  # not mkdtemp's 0700
+    assert stored_count(directory) == 7 and backups(directory) == []
+
+    empty = PlaceDatabase(16, 'model-a')
+    empty.save(directory)  # what a save after a reset does
+    assert len(PlaceDatabase.load(directory, 'model-a')) == 0
+    (backup,) = backups(directory)
+    assert backup.name == 'backup-000001'
+    kept = PlaceDatabase.load(backup, 'model-a')  # a backup is a snapshot folder
+    assert len(kept) == 7
+    np.testing.assert_allclose(kept.descriptor(3), rows[3], atol=1e-6)
+
+    # later saves never remove it, and never reuse its number
+    for count in (0, 2):
+        again, _ = filled(count=count) if count else (PlaceDatabase(16, 'model-a'), None)
+        snapshot = again.save(directory)
+        assert int(snapshot.name.split('-')[1]) > 1
+    assert backups(directory) == [backup] and len(PlaceDatabase.load(backup)) == 7
+    assert stored_count(directory) == 2
+
+    # keeping the current snapshot explicitly (the node does it on its first save after a
+    # reset) links its files, and is idempotent
+    second = keep_backup(directory)
+    assert second is not None and second != backup
+    assert keep_backup(directory) == second
+    current = directory / (directory / 'CURRENT').read_text().strip()
+    assert os.stat(second / 'index.faiss').st_ino == os.stat(current / 'index.faiss').st_ino
+    assert keep_backup(tmp_path / 'nothing') is None and stored_count(tmp_path / 'x') is None
+
+
+def test_a_snapshot_folder_that_gets_saves_of_its_own_loads_its_newest(tmp_path):
+    import shutil
+
+    database, _ = filled(count=5)
+    snapshot = database.save(tmp_path / 'db')
+    copied = tmp_path / 'restored'
+    shutil.copytree(snapshot, copied)  # restoring a backup: a bare snapshot folder
+    loaded = PlaceDatabase.load(copied, 'model-a')
+    assert len(loaded) == 5
+    loaded.add(unit_rows(1, 16, seed=9)[0], 99 * SECOND)
+    loaded.save(copied)
+    assert len(PlaceDatabase.load(copied, 'model-a')) == 6  # CURRENT wins over meta.json

@@ -175,3 +175,20 @@ def test_a_rejected_top1_gives_way_to_the_next_candidates(clouds, extractor):
     assert [m.id for m in chosen] == [4, 2, 1]
     with pytest.raises(BadConfig, match='verification.candidates'):
         make_config(**{'verification.candidates': 0})
+
+
+def test_a_new_run_takes_stamps_that_start_over_and_closures_name_both_runs(clouds, extractor):
+    detector = LoopClosureDetector(
+        make_config(**{'verification.enabled': False}), extractor=extractor
+    )
+    assert detector.process(clouds['place'], 100 * SECOND) == []
+    (same,) = detector.process(clouds['place'], 200 * SECOND)
+    assert (same.query_run_id, same.match_run_id) == (0, 0) and same.same_run
+    with pytest.raises(BadPointCloud, match='older than the previous submap'):
+        detector.process(clouds['place'], 100 * SECOND)  # the same stamps again: rejected
+    assert detector.start_run() == 1
+    (across,) = detector.process(clouds['place'], 100 * SECOND)  # ... unless a new run
+    assert (across.query_run_id, across.match_run_id) == (1, 0) and not across.same_run
+    assert across.as_dict()['match_run_id'] == 0
+    assert detector.database.run_ids == [0, 1] and len(detector.database) == 3
+    assert detector.start_run() == 2  # an empty run still counts up, never reuses an id

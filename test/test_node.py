@@ -445,3 +445,59 @@ def test_shipped_params_file_is_valid_for_the_node():
     assert not unknown, f'config/lpr_node.yaml names unknown parameters {unknown}'
     assert flat == {k: defaults[k] for k in flat}
     assert not any(k.startswith(('model.', 'bev.')) for k in flat)  # from the checkpoint
+
+
+def test_start_values_are_coerced_and_checked_before_anything_slow():
+    from rclpy.parameter import Parameter
+
+    from forestlpr_ros.errors import BadConfig
+    from forestlpr_ros.ros import params
+
+    checked = params.checked_start_values(
+        {
+            'database.exclude_recent_s': 30,  # an integer for a double
+            'node.queue_size': 8.0,  # a whole double for an integer
+            'model.levels': [1, 2],
+            'use_sim_time': True,  # not ours: left out
+            'qos_overrides./submap.subscription.depth': 3,
+        }
+    )
+    assert checked == {'database.exclude_recent_s': 30.0, 'node.queue_size': 8,
+                       'model.levels': (1, 2)}  # fmt: skip
+    assert isinstance(checked['database.exclude_recent_s'], float)
+    bad = [
+        ({'node.reliability': 'bogus'}, "node.reliability must be one of .*'bogus'"),
+        ({'database.exclude_recent_s': 'abc'}, 'database.exclude_recent_s must be a number'),
+        ({'node.queue_size': 0}, r'node.queue_size must be in \[1, 10000\], got 0'),
+        ({'policy.distance_threshold': 2.5}, 'policy.distance_threshold must be in'),
+        ({'node.queue_size': 2.5}, 'node.queue_size must be an integer'),
+        ({'database.exclude_recnt_s': 3}, "did you mean 'database.exclude_recent_s'"),
+        ({'verification.enabled': 1}, 'verification.enabled must be true or false'),
+    ]
+    for values, message in bad:
+        with pytest.raises(BadConfig, match=message):
+            params.checked_start_values(values)
+
+    converted = params.as_declared_types(
+        [
+            Parameter('policy.min_spacing_s', value=5),
+            Parameter('node.queue_size', value=3.0),
+            Parameter('database.top_k', value=2.5),  # not whole: left to the type check
+            Parameter('other', value=1),
+        ]
+    )
+    assert [(p.type_, p.value) for p in converted] == [
+        (Parameter.Type.DOUBLE, 5.0),
+        (Parameter.Type.INTEGER, 3),
+        (Parameter.Type.DOUBLE, 2.5),
+        (Parameter.Type.INTEGER, 1),
+    ]
+
+
+def test_autosave_needs_a_database_path():
+    from forestlpr_ros.config import NodeConfig
+    from forestlpr_ros.errors import BadConfig
+
+    with pytest.raises(BadConfig, match='autosave_period_s is 5.0 but node.database_path'):
+        NodeConfig(autosave_period_s=5.0)
+    assert NodeConfig(autosave_period_s=5.0, database_path='maps/db').autosave_period_s == 5.0
