@@ -5,7 +5,6 @@ next valid one, serve its services and save on SIGTERM."""
 from __future__ import annotations
 
 import array
-import os
 import signal
 import threading
 import time
@@ -17,6 +16,7 @@ from sensor_msgs.msg import PointCloud2, PointField
 from forestlpr_ros.errors import BadPointCloud
 from forestlpr_ros.ros.node import BoundedQueue, LatencyWindow, PoseBuffer, submap_points
 from forestlpr_ros.ros.pointcloud2 import numpy_to_pointcloud2
+from forestlpr_ros.ros.session import Participant
 
 DOMAIN_ID = 61
 
@@ -162,24 +162,18 @@ def node_checkpoint(tmp_dir) -> str:
     return str(path)
 
 
-class Session:
-    """rclpy context + a publisher/listener node on DOMAIN_ID, spun in a thread."""
+class Session(Participant):
+    """This process's side on DOMAIN_ID: submap and odometry publishers, the listener."""
 
     def __init__(self) -> None:
-        import rclpy
+        super().__init__(DOMAIN_ID, 'test_node_driver')
+
+    def setup(self) -> None:
         from nav_msgs.msg import Odometry
-        from rclpy.node import Node
         from visualization_msgs.msg import MarkerArray
 
         from forestlpr_ros.ros import qos
-        from forestlpr_ros.ros.session import Spinner, create_listener, use_ros_environment
 
-        self.saved_env = dict(os.environ)
-        use_ros_environment(DOMAIN_ID)
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=DOMAIN_ID)
-        self.node = Node('test_node_driver', context=self.context)
-        self.state = create_listener(self.node)
         self.markers = []
         self.node.create_subscription(
             MarkerArray, 'loop_closure_markers', self.markers.append, qos.latched_qos()
@@ -188,17 +182,6 @@ class Session:
             PointCloud2, 'submap', qos.player_qos('reliable', 1000)
         )
         self.odom = self.node.create_publisher(Odometry, 'odom', qos.player_qos('reliable', 10))
-        self.spinner = Spinner([self.node], context=self.context)
-        self.spinner.__enter__()
-
-    def close(self) -> None:
-        import rclpy
-
-        self.spinner.__exit__(None, None, None)
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-        os.environ.clear()
-        os.environ.update(self.saved_env)
 
     def publish_odom(self, stamp_ns: int, x: float) -> None:
         from nav_msgs.msg import Odometry
@@ -212,23 +195,6 @@ class Session:
         msg.pose.pose.position.x = x
         msg.pose.pose.orientation.w = 1.0
         self.odom.publish(msg)
-
-    def diagnostics(self) -> dict[str, str]:
-        from forestlpr_ros.ros.session import latest_diagnostics
-
-        return latest_diagnostics(self.state)
-
-    def call(self, service: str, timeout_s: float = 30.0):
-        from std_srvs.srv import Trigger
-
-        client = self.node.create_client(Trigger, service)
-        assert client.wait_for_service(timeout_sec=timeout_s), service
-        future = client.call_async(Trigger.Request())
-        deadline = time.monotonic() + timeout_s
-        while not future.done() and time.monotonic() < deadline:
-            time.sleep(0.02)
-        self.node.destroy_client(client)
-        return future.result()
 
 
 def _wait(condition, timeout_s, process, session=None):
@@ -341,10 +307,10 @@ def test_node_process_robustness_services_and_shutdown(tmp_path, forest_cloud):
         assert descriptor.floating_point_range[0].from_value == 0.05
 
         # services
-        saved = session.call('/lpr_node/save_database')
+        saved = session.call_trigger('/lpr_node/save_database')
         assert saved.success, saved.message
         assert len(PlaceDatabase.load(database, identity)) == 2
-        reset = session.call('/lpr_node/reset')
+        reset = session.call_trigger('/lpr_node/reset')
         assert reset.success
         _wait(lambda: session.diagnostics().get('database_size') == '0', 10, process)
         session.submaps.publish(_cloud(forest_cloud, t2))

@@ -260,3 +260,52 @@ class Spinner:
         self._stop.set()
         self._thread.join(5.0)
         self.executor.shutdown(timeout_sec=1.0)
+
+
+class Participant:
+    """This process's side of a local session: the DDS environment of ``domain_id`` set in
+    this process (restored by :meth:`close`), its own rclpy context and node, spun in a
+    thread and listening to lpr_node's outputs (``state``). Subclasses add publishers and
+    subscriptions in :meth:`setup`, which runs before the spinning starts."""
+
+    def __init__(self, domain_id: int, node_name: str) -> None:
+        import rclpy
+        from rclpy.node import Node
+
+        self._saved_env = dict(os.environ)
+        use_ros_environment(domain_id)
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain_id)
+        self.node = Node(node_name, context=self.context)
+        self.state = create_listener(self.node)
+        self.setup()
+        self._spinner = Spinner([self.node], context=self.context).__enter__()
+
+    def setup(self) -> None:
+        """Publishers and subscriptions beyond the listener's (none here)."""
+
+    def diagnostics(self) -> dict[str, str]:
+        return latest_diagnostics(self.state)
+
+    def call_trigger(self, service: str, timeout_s: float = 30.0) -> Any:
+        """Call a std_srvs/Trigger service; its response, or None after ``timeout_s``."""
+        from std_srvs.srv import Trigger
+
+        client = self.node.create_client(Trigger, service)
+        try:
+            if not client.wait_for_service(timeout_sec=timeout_s):
+                return None
+            future = client.call_async(Trigger.Request())
+            wait_until(future.done, timeout_s)
+            return future.result()
+        finally:
+            self.node.destroy_client(client)
+
+    def close(self) -> None:
+        import rclpy
+
+        self._spinner.__exit__(None, None, None)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+        os.environ.clear()
+        os.environ.update(self._saved_env)
