@@ -52,6 +52,10 @@ def test_round_trip(saved, config):
     assert loaded.metadata == metadata
     assert loaded.weights_digest == digest == weights_digest(model)
     assert not loaded.model.training
+    # built on the meta device and handed the stored tensors: none may be left unset
+    state = loaded.model.state_dict()
+    assert not any(t.is_meta for t in [*state.values(), *loaded.model.buffers()])
+    assert all(p.requires_grad for p in loaded.model.parameters())  # trainable as before
     slices = torch.rand(2, 5, 40, 40)
     with torch.no_grad():
         assert torch.equal(loaded.model(slices), model(slices))

@@ -21,6 +21,7 @@ an expected configuration; thresholds, database and node settings may differ fre
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import os
 from dataclasses import dataclass, field
@@ -34,6 +35,7 @@ from forestlpr_ros.config import ForestLPRConfig, config_hash, flatten, from_dic
 from forestlpr_ros.errors import BadCheckpoint, BadConfig
 from forestlpr_ros.io.atomic import atomic_open
 from forestlpr_ros.model.network import ForestLPR
+from forestlpr_ros.model.timm_compat import import_timm
 
 FORMAT = 'forestlpr-checkpoint'
 VERSION = 1
@@ -203,8 +205,7 @@ def load_checkpoint(
                 f'checkpoint {str(path)!r} does not match the configuration: '
                 + '; '.join(differences)
             )
-    model = ForestLPR(stored.model, stored.bev.num_slices)
-    load_exact_state_dict(model, state, source=str(path))
+    model = _model_holding(stored, state, source=str(path))
     model.eval()
     return LoadedCheckpoint(
         model=model,
@@ -215,8 +216,35 @@ def load_checkpoint(
     )
 
 
-def load_exact_state_dict(model: nn.Module, state: dict[str, torch.Tensor], source: str) -> None:
-    """``load_state_dict(strict=True)`` whose failure names missing, unexpected, reshaped keys."""
+def _model_holding(
+    config: ForestLPRConfig, state: dict[str, torch.Tensor], source: str
+) -> ForestLPR:
+    """The network with the tensors of ``state``.
+
+    It is built on the meta device and handed the checkpoint's tensors, skipping the random
+    initialisation that loading would overwrite at once (1-2.5 s of lpr_node's start on a
+    shared 2-core machine). Where that would leave a tensor unset or change a dtype, it is
+    built and loaded the ordinary way.
+    """
+    import_timm()  # before the meta device: tensors made at timm's import must be real
+    with torch.device('meta'):
+        skeleton = ForestLPR(config.model, config.bev.num_slices)
+    own = skeleton.state_dict()
+    if all(name not in own or own[name].dtype == value.dtype for name, value in state.items()):
+        load_exact_state_dict(skeleton, state, source=source, assign=True)
+        tensors = itertools.chain(skeleton.parameters(), skeleton.buffers())
+        if not any(tensor.is_meta for tensor in tensors):
+            return skeleton
+    model = ForestLPR(config.model, config.bev.num_slices)
+    load_exact_state_dict(model, state, source=source)
+    return model
+
+
+def load_exact_state_dict(
+    model: nn.Module, state: dict[str, torch.Tensor], source: str, *, assign: bool = False
+) -> None:
+    """``load_state_dict(strict=True)`` whose failure names missing, unexpected, reshaped keys;
+    ``assign``: the model takes the tensors themselves (see ``nn.Module.load_state_dict``)."""
     own = model.state_dict()
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))
@@ -230,7 +258,7 @@ def load_exact_state_dict(model: nn.Module, state: dict[str, torch.Tensor], sour
             f'state dict of {source!r} does not fit the model: missing {missing[:8]!r}, '
             f'unexpected {unexpected[:8]!r}, shape mismatch {reshaped[:8]!r}'
         )
-    model.load_state_dict(state, strict=True)
+    model.load_state_dict(state, strict=True, assign=assign)
 
 
 def copy_matching_weights(
