@@ -11,7 +11,9 @@
 
 Everything lands in DIR: forest_bag/, ground_truth.csv, closures.csv, loop_closures.png,
 bev_slices.png (the first submap's BEV slices), database/, lpr_node.log, summary.json.
-``--bev-only`` keeps the stage-1 demo: one generated submap's BEV slices.
+Each run starts from an empty database (the last run's is kept as database.previous/: loaded,
+it would turn the sequence into a second session of itself). ``--bev-only`` keeps the
+stage-1 demo: one generated submap's BEV slices.
 """
 
 from __future__ import annotations
@@ -193,6 +195,14 @@ def run(args: argparse.Namespace) -> int:
     loaded = load_checkpoint(checkpoint)
     model_config = loaded.config
     del loaded
+    database = out / 'database'
+    if database.exists():
+        import shutil
+
+        previous = out / 'database.previous'
+        shutil.rmtree(previous, ignore_errors=True)
+        database.rename(previous)
+        _say(f"  the last run's database is kept as {previous}; this run starts empty")
 
     # Start the node first: it loads the model while the forest is simulated.
     node_process = NodeProcess(
@@ -202,7 +212,7 @@ def run(args: argparse.Namespace) -> int:
             'node.odom_topic': 'odom',
             'node.queue_size': 256,  # the demo wants every submap, not the newest
             'node.qos_depth': 64,
-            'node.database_path': str((out / 'database').resolve()),
+            'node.database_path': str(database.resolve()),
             'node.diagnostics_period_s': 0.5,
             'database.exclude_recent_s': float(args.exclude_recent_s),
         },
