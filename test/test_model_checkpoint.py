@@ -192,3 +192,28 @@ def test_operating_point_is_written_into_the_checkpoint(saved, tmp_path):
     with pytest.raises(BadDataset):
         read_operating_point(results, 'other')
     assert main(['--checkpoint', str(path), '--results', str(tmp_path / 'missing.json')]) == 1
+
+
+def test_stored_config_is_read_without_torch(saved, tmp_path, config):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from forestlpr_ros.model.stored_config import read_stored_config
+
+    path = saved[0]
+    assert read_stored_config(path) == load_checkpoint(path).config == config
+    garbage = tmp_path / 'garbage.pt'
+    garbage.write_bytes(b'PK\x03\x04 not really a zip')
+    assert read_stored_config(garbage) is None and read_stored_config(tmp_path / 'no') is None
+    probe = (
+        'import sys; from forestlpr_ros.model.stored_config import read_stored_config; '
+        f'c = read_stored_config({str(path)!r}); '
+        "print(c.model.embed_dim, 'torch' in sys.modules)"
+    )
+    repo = str(Path(__file__).resolve().parent.parent)
+    out = subprocess.run(
+        [sys.executable, '-c', probe], capture_output=True, text=True, timeout=60,
+        env={'PYTHONPATH': repo, 'PATH': '/usr/bin:/bin'},
+    )  # fmt: skip
+    assert out.stdout.split() == [str(config.model.embed_dim), 'False'], out.stderr

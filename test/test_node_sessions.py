@@ -259,6 +259,9 @@ def test_a_bad_parameter_fails_fast_with_one_line(tmp_path):
         ({'params_file': bad_file}, 'database.top_k must be an integer'),
         ({'parameters': {'node.queue_size': 0}}, 'node.queue_size must be in [1, 10000]'),
         ({'parameters': {'node.autosave_period_s': 10}}, 'node.database_path is empty'),
+        # against the checkpoint's own configuration, read without torch
+        ({'parameters': {'preprocess.h_min': 7.0}}, 'preprocess.h_max must be > preprocess.h_min'),
+        ({'parameters': {'model.depth': 2}}, 'model.levels must lie in [1, depth=2]'),
     ]
     for kwargs, message in cases:
         process = NodeProcess(DOMAIN_ID, log_path=tmp_path / 'bad.log', **kwargs)

@@ -35,17 +35,13 @@ from forestlpr_ros.config import ForestLPRConfig, config_hash, flatten, from_dic
 from forestlpr_ros.errors import BadCheckpoint, BadConfig
 from forestlpr_ros.io.atomic import atomic_open
 from forestlpr_ros.model.network import ForestLPR
+from forestlpr_ros.model.stored_config import default_checkpoint_path  # noqa: F401 (re-export)
 from forestlpr_ros.model.timm_compat import import_timm
 
 FORMAT = 'forestlpr-checkpoint'
 VERSION = 1
 DESCRIPTOR_SECTIONS = ('preprocess', 'bev', 'model')
 DIGEST_CHARS = 16
-
-
-def default_checkpoint_path() -> Path:
-    """The shipped CPU model, ``forestlpr_ros/weights/forestlpr_cpu.pt`` (may not exist)."""
-    return Path(__file__).resolve().parent.parent / 'weights' / 'forestlpr_cpu.pt'
 
 
 def weights_digest(weights: nn.Module | dict[str, torch.Tensor]) -> str:

@@ -69,7 +69,6 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point
-from scipy.spatial.transform import Rotation
 from std_msgs.msg import ColorRGBA, Float64MultiArray, MultiArrayDimension
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -169,6 +168,8 @@ def lio_sam_message(closure: Any) -> Float64MultiArray:
 def _closure_row(closure: Any) -> list[float]:
     transform = np.asarray(closure.transform, dtype=np.float64).reshape(4, 4)
     covariance = np.asarray(closure.covariance, dtype=np.float64).reshape(6, 6)
+    from scipy.spatial.transform import Rotation  # here: scipy costs lpr_node's checks 0.4 s
+
     quat = Rotation.from_matrix(transform[:3, :3]).as_quat()  # x, y, z, w
     if quat[3] < 0:  # one canonical sign
         quat = -quat
@@ -225,6 +226,8 @@ def decode_loop_closures(msg: Any) -> list[DecodedLoopClosure]:
         raise ForestLPRError(
             f'{dims[1].label}: {data.size!r} values for {rows!r} rows of {row_size}'
         )
+    from scipy.spatial.transform import Rotation
+
     out = []
     for row in data.reshape(rows, row_size):
         sessions = (int(row[54]), int(row[55])) if row_size == ROW_SIZE else (None, None)

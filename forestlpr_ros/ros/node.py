@@ -333,10 +333,13 @@ class LprNode(Node):
         """Every value given at start checked, before anything slow is imported.
 
         Types (an integer for a double is that double), choices, ranges and unknown names of
-        all parameters, the whole node section (which does not depend on the checkpoint),
-        ``config_file`` and the checkpoint file's existence. Returns (config_file, its
-        configuration or None, the node section, the checked values by name).
+        all parameters, ``config_file``, the checkpoint file's existence, and the whole
+        configuration against the checkpoint's stored one (read without torch; where that
+        fails, the node section alone, the rest once the model is loaded). Returns
+        (config_file, its configuration or None, the node section, the checked values).
         """
+        from forestlpr_ros.model.stored_config import default_checkpoint_path, read_stored_config
+
         given = params.start_values(self)
         config_file = given.get(params.CONFIG_FILE_PARAMETER, '')
         if not isinstance(config_file, str):
@@ -355,6 +358,10 @@ class LprNode(Node):
         database_path = Path(node_config.database_path) if node_config.database_path else None
         if database_path is not None and database_path.exists() and not database_path.is_dir():
             raise BadConfig(f'node.database_path {str(database_path)!r} is not a folder')
+        trained = read_stored_config(node_config.checkpoint or default_checkpoint_path())
+        if trained is not None:
+            defaults = _start_defaults(trained, base, node_defaults, node_config.checkpoint)
+            _check_baked_sections(with_overrides(defaults, values), trained)
         return config_file, base, node_config, values
 
     def _configure(
@@ -388,32 +395,23 @@ class LprNode(Node):
             ),
             ignore_override=True,
         )
-        node_defaults = base.node if base is not None else NodeConfig()
         checkpoint = node_config.checkpoint
         self.declare_parameter(
             'node.checkpoint',
             checkpoint,
-            params.parameter_descriptor('node.checkpoint', node_defaults.checkpoint),
+            params.parameter_descriptor('node.checkpoint', ''),
             ignore_override=True,
         )
         checkpoint_path = Path(checkpoint) if checkpoint else default_checkpoint_path()
         loaded = load_checkpoint(checkpoint_path)
         trained = loaded.config
-        source = base if base is not None else trained
         if base is not None and (base.model != trained.model or base.bev != trained.bev):
             self.get_logger().warning(
                 f'{config_file!r}: its bev/model sections differ from the checkpoint; the '
                 "checkpoint's are used"
             )
-        defaults = ForestLPRConfig(
-            preprocess=source.preprocess,
-            bev=trained.bev,
-            model=trained.model,
-            database=source.database,
-            policy=source.policy,
-            verification=source.verification,
-            node=dataclasses.replace(node_defaults, checkpoint=checkpoint),
-        )
+        node_defaults = base.node if base is not None else NodeConfig()
+        defaults = _start_defaults(trained, base, node_defaults, checkpoint)
         params.declare_config_parameters(self, defaults, skip={'node.checkpoint'}, values=values)
         config = params.config_from_parameters(self, defaults)
         detector = LoopClosureDetector(config, checkpoint=loaded)
@@ -747,6 +745,36 @@ class LprNode(Node):
                 self.get_logger().info(f'final save: {summary}')
             except (ForestLPRError, OSError) as err:
                 self.get_logger().error(f'final database save failed: {err}')
+
+
+def _start_defaults(
+    trained: ForestLPRConfig,
+    base: ForestLPRConfig | None,
+    node_defaults: NodeConfig,
+    checkpoint: str,
+) -> ForestLPRConfig:
+    """The configuration before the start values: bev and model from the checkpoint, the
+    other sections from ``config_file`` when given, else from the checkpoint."""
+    source = base if base is not None else trained
+    return ForestLPRConfig(
+        preprocess=source.preprocess,
+        bev=trained.bev,
+        model=trained.model,
+        database=source.database,
+        policy=source.policy,
+        verification=source.verification,
+        node=dataclasses.replace(node_defaults, checkpoint=checkpoint),
+    )
+
+
+def _check_baked_sections(config: ForestLPRConfig, trained: ForestLPRConfig) -> None:
+    """bev.* and model.* may be given only as the checkpoint has them (the weights' input)."""
+    for section in ('bev', 'model'):
+        if getattr(config, section) != getattr(trained, section):
+            raise BadConfig(
+                f'{section}.* parameters differ from the checkpoint it was trained with: '
+                f'{getattr(config, section)!r} vs {getattr(trained, section)!r}'
+            )
 
 
 def _holds_database(path: Path) -> bool:
