@@ -596,6 +596,16 @@ def dump_config(config: Any) -> str:
     return yaml.safe_dump(to_dict(config), sort_keys=False, default_flow_style=False)
 
 
+def check_checkpoint_sections(stored: ForestLPRConfig, config: ForestLPRConfig) -> None:
+    """The model and bev sections must be the checkpoint's (what the weights expect)."""
+    for name in ('model', 'bev'):
+        if getattr(stored, name) != getattr(config, name):
+            raise BadConfig(
+                f"configuration section {name!r} differs from the checkpoint's: "
+                f'{getattr(config, name)!r} vs {getattr(stored, name)!r}'
+            )
+
+
 def config_hash(*sections: Any) -> str:
     """A short stable hash identifying sections (e.g. what a descriptor depends on)."""
     payload = json.dumps([to_dict(s) for s in sections], sort_keys=True)

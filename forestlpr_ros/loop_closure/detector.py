@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from forestlpr_ros.config import ForestLPRConfig, with_overrides
+from forestlpr_ros.config import ForestLPRConfig, check_checkpoint_sections, with_overrides
 from forestlpr_ros.database.place_db import Match, PlaceDatabase
 from forestlpr_ros.errors import BadConfig, BadDatabase, BadPointCloud
 from forestlpr_ros.loop_closure.policy import CandidatePolicy, PolicyDecision
@@ -79,7 +79,7 @@ class LoopClosureDetector:
             loaded = checkpoint
             if not isinstance(loaded, LoadedCheckpoint):
                 loaded = load_checkpoint(checkpoint or default_checkpoint_path())
-            _check_sections(loaded.config, config)
+            check_checkpoint_sections(loaded.config, config)
             extractor = DescriptorExtractor(loaded.model, config)
             identity = identity or descriptor_identity(config, loaded.weights_digest)
         elif identity is None:
@@ -294,16 +294,6 @@ class LoopClosureDetector:
         self._geometries.move_to_end(entry_id)
         while len(self._geometries) > _GEOMETRY_CACHE:
             self._geometries.popitem(last=False)
-
-
-def _check_sections(stored: ForestLPRConfig, config: ForestLPRConfig) -> None:
-    """The model and bev sections must be the checkpoint's (what the weights expect)."""
-    for name in ('model', 'bev'):
-        if getattr(stored, name) != getattr(config, name):
-            raise BadConfig(
-                f"configuration section {name!r} differs from the checkpoint's: "
-                f'{getattr(config, name)!r} vs {getattr(stored, name)!r}'
-            )
 
 
 def _closure(

@@ -57,7 +57,13 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
 from forestlpr_ros import __version__
-from forestlpr_ros.config import ForestLPRConfig, NodeConfig, load_config, with_overrides
+from forestlpr_ros.config import (
+    ForestLPRConfig,
+    NodeConfig,
+    check_checkpoint_sections,
+    load_config,
+    with_overrides,
+)
 from forestlpr_ros.errors import BadConfig, BadPointCloud, ForestLPRError
 from forestlpr_ros.ros import messages, params, qos
 
@@ -361,7 +367,7 @@ class LprNode(Node):
         trained = read_stored_config(node_config.checkpoint or default_checkpoint_path())
         if trained is not None:
             defaults = _start_defaults(trained, base, node_defaults, node_config.checkpoint)
-            _check_baked_sections(with_overrides(defaults, values), trained)
+            check_checkpoint_sections(trained, with_overrides(defaults, values))
         return config_file, base, node_config, values
 
     def _configure(
@@ -765,16 +771,6 @@ def _start_defaults(
         verification=source.verification,
         node=dataclasses.replace(node_defaults, checkpoint=checkpoint),
     )
-
-
-def _check_baked_sections(config: ForestLPRConfig, trained: ForestLPRConfig) -> None:
-    """bev.* and model.* may be given only as the checkpoint has them (the weights' input)."""
-    for section in ('bev', 'model'):
-        if getattr(config, section) != getattr(trained, section):
-            raise BadConfig(
-                f'{section}.* parameters differ from the checkpoint it was trained with: '
-                f'{getattr(config, section)!r} vs {getattr(trained, section)!r}'
-            )
 
 
 def _holds_database(path: Path) -> bool:
