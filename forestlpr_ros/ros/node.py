@@ -263,6 +263,9 @@ class LprNode(Node):
         start = self._check_start_values()
         self.get_logger().info(f'forestlpr_ros {__version__} starting')
         self.config, self.detector = self._configure(*start)
+        from forestlpr_ros.model.inference import describe_inference_path
+
+        self.get_logger().info(describe_inference_path(self.detector.extractor))
         node_config = self.config.node
         self._poses = PoseBuffer()
         self._queue = BoundedQueue(node_config.queue_size)
