@@ -407,3 +407,58 @@ def test_a_snapshot_folder_that_gets_saves_of_its_own_loads_its_newest(tmp_path)
     loaded.add(unit_rows(1, 16, seed=9)[0], 99 * SECOND)
     loaded.save(copied)
     assert len(PlaceDatabase.load(copied, 'model-a')) == 6  # CURRENT wins over meta.json
+
+
+EMPTY_SAVE_SCRIPT = textwrap.dedent(
+    """
+    import os, signal, sys
+    from forestlpr_ros.database import PlaceDatabase
+
+    kill_at = int(sys.argv[2])
+    real_fsync = os.fsync
+    calls = [0]
+
+    def fsync(fd):
+        real_fsync(fd)
+        calls[0] += 1
+        if calls[0] == kill_at:
+            os.kill(os.getpid(), signal.SIGKILL)
+
+    os.fsync = fsync
+    PlaceDatabase(16, 'model-a').save(sys.argv[1])  # a save after a reset
+    print('fsyncs', calls[0])
+    """
+)
+
+
+def test_kill_while_an_empty_save_keeps_the_backup_never_loses_the_map(tmp_path):
+    import shutil
+
+    from forestlpr_ros.database.place_db import backups
+
+    directory = tmp_path / 'db'
+    filled(count=10)[0].save(directory)
+    script = tmp_path / 'empty_save_and_die.py'
+    script.write_text(EMPTY_SAVE_SCRIPT)
+    env = {**os.environ, 'PYTHONPATH': str(REPO)}
+
+    def run(target: Path, kill_at: int) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [sys.executable, str(script), str(target), str(kill_at)],
+            env=env, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+
+    shutil.copytree(directory, tmp_path / 'copy')
+    dry = run(tmp_path / 'copy', 0)
+    assert dry.returncode == 0, dry.stderr
+    total = int(dry.stdout.split()[-1])
+    for kill_at in range(1, total + 1):
+        target = tmp_path / f'kill{kill_at}'
+        shutil.copytree(directory, target)
+        assert run(target, kill_at).returncode == -signal.SIGKILL
+        current = len(PlaceDatabase.load(target, 'model-a'))  # never raises
+        kept = backups(target)
+        assert current in (0, 10)
+        # wherever it died, the 10 entries are loadable: as the current snapshot, or a backup
+        assert current == 10 or [len(PlaceDatabase.load(b)) for b in kept] == [10]
+        assert all(len(PlaceDatabase.load(b)) == 10 for b in kept)  # a backup is whole
