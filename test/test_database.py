@@ -202,7 +202,8 @@ def test_save_load_round_trip(tmp_path):
     assert meta['format_version'] == 1 and meta['count'] == 14 and meta['dim'] == 16
 
 
-KILL_SCRIPT = textwrap.dedent(
+# argv: database folder, the fsync call to die at (0: none); prints the fsyncs made
+FSYNC_KILLER = textwrap.dedent(
     """
     import os, signal, sys
     import numpy as np
@@ -217,7 +218,11 @@ KILL_SCRIPT = textwrap.dedent(
         calls[0] += 1
         if calls[0] == kill_at:
             os.kill(os.getpid(), signal.SIGKILL)
+    """
+)
 
+KILL_SCRIPT = FSYNC_KILLER + textwrap.dedent(
+    """
     database = PlaceDatabase.load(sys.argv[1], 'model-a')
     rows = np.random.default_rng(1).standard_normal((5, 16)).astype(np.float32)
     for i, row in enumerate(rows):
@@ -409,21 +414,8 @@ def test_a_snapshot_folder_that_gets_saves_of_its_own_loads_its_newest(tmp_path)
     assert len(PlaceDatabase.load(copied, 'model-a')) == 6  # CURRENT wins over meta.json
 
 
-EMPTY_SAVE_SCRIPT = textwrap.dedent(
+EMPTY_SAVE_SCRIPT = FSYNC_KILLER + textwrap.dedent(
     """
-    import os, signal, sys
-    from forestlpr_ros.database import PlaceDatabase
-
-    kill_at = int(sys.argv[2])
-    real_fsync = os.fsync
-    calls = [0]
-
-    def fsync(fd):
-        real_fsync(fd)
-        calls[0] += 1
-        if calls[0] == kill_at:
-            os.kill(os.getpid(), signal.SIGKILL)
-
     os.fsync = fsync
     PlaceDatabase(16, 'model-a').save(sys.argv[1])  # a save after a reset
     print('fsyncs', calls[0])
