@@ -5,7 +5,6 @@ next valid one, serve its services and save on SIGTERM."""
 from __future__ import annotations
 
 import array
-import os
 import signal
 import threading
 import time
@@ -17,6 +16,7 @@ from sensor_msgs.msg import PointCloud2, PointField
 from forestlpr_ros.errors import BadPointCloud
 from forestlpr_ros.ros.node import BoundedQueue, LatencyWindow, PoseBuffer, submap_points
 from forestlpr_ros.ros.pointcloud2 import numpy_to_pointcloud2
+from forestlpr_ros.ros.session import Participant
 
 DOMAIN_ID = 61
 
@@ -162,24 +162,18 @@ def node_checkpoint(tmp_dir) -> str:
     return str(path)
 
 
-class Session:
-    """rclpy context + a publisher/listener node on DOMAIN_ID, spun in a thread."""
+class Session(Participant):
+    """This process's side on DOMAIN_ID: submap and odometry publishers, the listener."""
 
     def __init__(self) -> None:
-        import rclpy
+        super().__init__(DOMAIN_ID, 'test_node_driver')
+
+    def setup(self) -> None:
         from nav_msgs.msg import Odometry
-        from rclpy.node import Node
         from visualization_msgs.msg import MarkerArray
 
         from forestlpr_ros.ros import qos
-        from forestlpr_ros.ros.session import Spinner, create_listener, use_ros_environment
 
-        self.saved_env = dict(os.environ)
-        use_ros_environment(DOMAIN_ID)
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=DOMAIN_ID)
-        self.node = Node('test_node_driver', context=self.context)
-        self.state = create_listener(self.node)
         self.markers = []
         self.node.create_subscription(
             MarkerArray, 'loop_closure_markers', self.markers.append, qos.latched_qos()
@@ -188,17 +182,6 @@ class Session:
             PointCloud2, 'submap', qos.player_qos('reliable', 1000)
         )
         self.odom = self.node.create_publisher(Odometry, 'odom', qos.player_qos('reliable', 10))
-        self.spinner = Spinner([self.node], context=self.context)
-        self.spinner.__enter__()
-
-    def close(self) -> None:
-        import rclpy
-
-        self.spinner.__exit__(None, None, None)
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-        os.environ.clear()
-        os.environ.update(self.saved_env)
 
     def publish_odom(self, stamp_ns: int, x: float) -> None:
         from nav_msgs.msg import Odometry
@@ -212,23 +195,6 @@ class Session:
         msg.pose.pose.position.x = x
         msg.pose.pose.orientation.w = 1.0
         self.odom.publish(msg)
-
-    def diagnostics(self) -> dict[str, str]:
-        from forestlpr_ros.ros.session import latest_diagnostics
-
-        return latest_diagnostics(self.state)
-
-    def call(self, service: str, timeout_s: float = 30.0):
-        from std_srvs.srv import Trigger
-
-        client = self.node.create_client(Trigger, service)
-        assert client.wait_for_service(timeout_sec=timeout_s), service
-        future = client.call_async(Trigger.Request())
-        deadline = time.monotonic() + timeout_s
-        while not future.done() and time.monotonic() < deadline:
-            time.sleep(0.02)
-        self.node.destroy_client(client)
-        return future.result()
 
 
 def _wait(condition, timeout_s, process, session=None):
@@ -341,10 +307,10 @@ def test_node_process_robustness_services_and_shutdown(tmp_path, forest_cloud):
         assert descriptor.floating_point_range[0].from_value == 0.05
 
         # services
-        saved = session.call('/lpr_node/save_database')
+        saved = session.call_trigger('/lpr_node/save_database')
         assert saved.success, saved.message
         assert len(PlaceDatabase.load(database, identity)) == 2
-        reset = session.call('/lpr_node/reset')
+        reset = session.call_trigger('/lpr_node/reset')
         assert reset.success
         _wait(lambda: session.diagnostics().get('database_size') == '0', 10, process)
         session.submaps.publish(_cloud(forest_cloud, t2))
@@ -445,3 +411,59 @@ def test_shipped_params_file_is_valid_for_the_node():
     assert not unknown, f'config/lpr_node.yaml names unknown parameters {unknown}'
     assert flat == {k: defaults[k] for k in flat}
     assert not any(k.startswith(('model.', 'bev.')) for k in flat)  # from the checkpoint
+
+
+def test_start_values_are_coerced_and_checked_before_anything_slow():
+    from rclpy.parameter import Parameter
+
+    from forestlpr_ros.errors import BadConfig
+    from forestlpr_ros.ros import params
+
+    checked = params.checked_start_values(
+        {
+            'database.exclude_recent_s': 30,  # an integer for a double
+            'node.queue_size': 8.0,  # a whole double for an integer
+            'model.levels': [1, 2],
+            'use_sim_time': True,  # not ours: left out
+            'qos_overrides./submap.subscription.depth': 3,
+        }
+    )
+    assert checked == {'database.exclude_recent_s': 30.0, 'node.queue_size': 8,
+                       'model.levels': (1, 2)}  # fmt: skip
+    assert isinstance(checked['database.exclude_recent_s'], float)
+    bad = [
+        ({'node.reliability': 'bogus'}, "node.reliability must be one of .*'bogus'"),
+        ({'database.exclude_recent_s': 'abc'}, 'database.exclude_recent_s must be a number'),
+        ({'node.queue_size': 0}, r'node.queue_size must be in \[1, 10000\], got 0'),
+        ({'policy.distance_threshold': 2.5}, 'policy.distance_threshold must be in'),
+        ({'node.queue_size': 2.5}, 'node.queue_size must be an integer'),
+        ({'database.exclude_recnt_s': 3}, "did you mean 'database.exclude_recent_s'"),
+        ({'verification.enabled': 1}, 'verification.enabled must be true or false'),
+    ]
+    for values, message in bad:
+        with pytest.raises(BadConfig, match=message):
+            params.checked_start_values(values)
+
+    converted = params.as_declared_types(
+        [
+            Parameter('policy.min_spacing_s', value=5),
+            Parameter('node.queue_size', value=3.0),
+            Parameter('database.top_k', value=2.5),  # not whole: left to the type check
+            Parameter('other', value=1),
+        ]
+    )
+    assert [(p.type_, p.value) for p in converted] == [
+        (Parameter.Type.DOUBLE, 5.0),
+        (Parameter.Type.INTEGER, 3),
+        (Parameter.Type.DOUBLE, 2.5),
+        (Parameter.Type.INTEGER, 1),
+    ]
+
+
+def test_autosave_needs_a_database_path():
+    from forestlpr_ros.config import NodeConfig
+    from forestlpr_ros.errors import BadConfig
+
+    with pytest.raises(BadConfig, match='autosave_period_s is 5.0 but node.database_path'):
+        NodeConfig(autosave_period_s=5.0)
+    assert NodeConfig(autosave_period_s=5.0, database_path='maps/db').autosave_period_s == 5.0

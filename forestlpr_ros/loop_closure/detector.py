@@ -10,7 +10,9 @@ voxel-downsampled geometry that later verifications of it need.
 Multi-session: :meth:`LoopClosureDetector.load_database` loads the database of an earlier
 mapping run (same descriptor identity) and starts a new run id; live submaps are then
 matched against the old run (no time exclusion across runs) and the new one (with the
-exclusion window) while they are added.
+exclusion window) while they are added. :meth:`LoopClosureDetector.start_run` begins a new
+run without forgetting anything (a bag played again, a clock reset). Each closure carries
+the run ids of both submaps.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from forestlpr_ros.config import ForestLPRConfig, with_overrides
+from forestlpr_ros.config import ForestLPRConfig, check_checkpoint_sections, with_overrides
 from forestlpr_ros.database.place_db import Match, PlaceDatabase
 from forestlpr_ros.errors import BadConfig, BadDatabase, BadPointCloud
 from forestlpr_ros.loop_closure.policy import CandidatePolicy, PolicyDecision
@@ -77,7 +79,7 @@ class LoopClosureDetector:
             loaded = checkpoint
             if not isinstance(loaded, LoadedCheckpoint):
                 loaded = load_checkpoint(checkpoint or default_checkpoint_path())
-            _check_sections(loaded.config, config)
+            check_checkpoint_sections(loaded.config, config)
             extractor = DescriptorExtractor(loaded.model, config)
             identity = identity or descriptor_identity(config, loaded.weights_digest)
         elif identity is None:
@@ -144,6 +146,13 @@ class LoopClosureDetector:
         self.last_timings_ms = {}
         self.last_decision = None
         self.last_verification = None
+
+    def start_run(self) -> int:
+        """Later submaps form a new run (mapping session), matched against every earlier one
+        without time exclusion; returns its id. Stamps may start over in it."""
+        self.run_id = max([*self._database.run_ids, self.run_id]) + 1
+        self.policy.reset()
+        return self.run_id
 
     def save_database(self, directory: str | os.PathLike) -> Path:
         """Save the database atomically (see :meth:`PlaceDatabase.save`)."""
@@ -222,11 +231,13 @@ class LoopClosureDetector:
                         continue
                     verification = self.verifier.verify(geometry, stored)
                     if verification.accepted:
-                        closures.append(_closure(query_id, stamp_ns, candidate, verification))
+                        closures.append(
+                            _closure(query_id, stamp_ns, self.run_id, candidate, verification)
+                        )
                         break
                 tick = lap('verify', tick)
             else:
-                closures.append(_closure(query_id, stamp_ns, best, None))
+                closures.append(_closure(query_id, stamp_ns, self.run_id, best, None))
             if closures:
                 self.policy.record_published(stamp_ns)
         added = self._database.add(descriptor, stamp_ns, self.run_id, pose, points=geometry.points)
@@ -285,19 +296,14 @@ class LoopClosureDetector:
             self._geometries.popitem(last=False)
 
 
-def _check_sections(stored: ForestLPRConfig, config: ForestLPRConfig) -> None:
-    """The model and bev sections must be the checkpoint's (what the weights expect)."""
-    for name in ('model', 'bev'):
-        if getattr(stored, name) != getattr(config, name):
-            raise BadConfig(
-                f"configuration section {name!r} differs from the checkpoint's: "
-                f'{getattr(config, name)!r} vs {getattr(stored, name)!r}'
-            )
-
-
 def _closure(
-    query_id: int, stamp_ns: int, match: Any, verification: VerificationResult | None
+    query_id: int,
+    stamp_ns: int,
+    run_id: int,
+    match: Any,
+    verification: VerificationResult | None,
 ) -> LoopClosure:
+    runs = {'query_run_id': int(run_id), 'match_run_id': int(match.run_id)}
     if verification is None:
         return LoopClosure(
             query_id=query_id,
@@ -311,6 +317,7 @@ def _closure(
             transform=np.eye(4),
             covariance=np.eye(6) * 1e6,
             yaw_rad=0.0,
+            **runs,
         )
     return LoopClosure(
         query_id=query_id,
@@ -324,4 +331,5 @@ def _closure(
         transform=verification.transform,
         covariance=verification.covariance,
         yaw_rad=verification.yaw_rad,
+        **runs,
     )
