@@ -300,10 +300,20 @@ class VerificationConfig:
     ``candidates``: when the accepted top-1 fails verification, the next nearest database
     matches (each still under ``policy.distance_threshold``) are verified in turn, up to this
     many in all; the first one accepted is published.
+
+    ``rerank_top_k``: before that, the nearest K matches under the threshold are re-ranked
+    by the best correlation of their band images with the query's (``rerank_yaw_steps``
+    yaws over the full circle, shifts up to ``rerank_max_shift`` m, ``rerank_cell`` m
+    cells), so the candidates verified are those whose trunks line up best; 0 or 1 keeps the
+    descriptor's order.
     """
 
     enabled: bool = True
     candidates: int = 3
+    rerank_top_k: int = 0
+    rerank_cell: float = 1.0
+    rerank_yaw_steps: int = 36
+    rerank_max_shift: float = 4.0
     yaw_steps: int = 72
     icp_max_distance: float = 1.0
     icp_iterations: int = 30
@@ -329,6 +339,14 @@ class VerificationConfig:
         )
         _check(
             self.max_offset > 0, f'verification.max_offset must be > 0, got {self.max_offset!r}'
+        )
+        _check(
+            self.rerank_top_k >= 0,
+            f'verification.rerank_top_k must be >= 0, got {self.rerank_top_k!r}',
+        )
+        _check(
+            self.rerank_cell > 0 and self.rerank_max_shift >= 0 and self.rerank_yaw_steps >= 4,
+            'verification.rerank_cell must be > 0, rerank_max_shift >= 0, rerank_yaw_steps >= 4',
         )
         _check(self.yaw_steps >= 4, f'verification.yaw_steps must be >= 4, got {self.yaw_steps!r}')
         _check(

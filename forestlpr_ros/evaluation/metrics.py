@@ -101,25 +101,64 @@ def _check_stamps(stamps_s: np.ndarray) -> np.ndarray:
     return stamps_s
 
 
+def database_sizes(
+    stamps_s: np.ndarray,
+    time_window_s: float,
+    *,
+    exclude_recent_n: int = 0,
+    reference_window: bool = False,
+) -> np.ndarray:
+    """(N,) int64: submap ``q`` may match the prefix ``[0, size[q])`` of its own sequence, the
+    submaps with ``t <= t_q - T`` and at least ``exclude_recent_n`` submaps older (the rule of
+    ``PlaceDatabase.eligible_ranges``), plus the first newer one when ``reference_window``."""
+    stamps_s = _check_stamps(stamps_s)
+    sizes = np.searchsorted(stamps_s, stamps_s - time_window_s, side='right').astype(np.int64)
+    positions = np.arange(stamps_s.size)
+    if reference_window:
+        sizes = np.minimum(sizes + 1, positions)
+    if exclude_recent_n:
+        sizes = np.minimum(sizes, np.maximum(positions - int(exclude_recent_n) + 1, 0))
+    return sizes
+
+
 def intra_windows(
     stamps_s: np.ndarray, time_window_s: float, *, reference_window: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
     """Which submaps are queries and how large each one's database prefix is.
 
     stamps_s (N,) seconds, non-decreasing. Returns ``(is_query (N,) bool, database_size (N,)
-    int64)``: submap ``q``'s database is ``[0, database_size[q])``, the submaps with
-    ``t <= t_q - T`` (plus the first newer one when ``reference_window``). ``database_size`` is
-    0 for non-queries.
+    int64)``: submap ``q``'s database is ``[0, database_size[q])`` (:func:`database_sizes`).
+    ``database_size`` is 0 for non-queries.
     """
     stamps_s = _check_stamps(stamps_s)
     if stamps_s.size == 0:
         return np.zeros(0, bool), np.zeros(0, np.int64)
     is_query = stamps_s - stamps_s[0] >= time_window_s
-    sizes = np.searchsorted(stamps_s, stamps_s - time_window_s, side='right').astype(np.int64)
-    if reference_window:
-        sizes = np.minimum(sizes + 1, np.arange(stamps_s.size))
+    sizes = database_sizes(stamps_s, time_window_s, reference_window=reference_window)
     sizes[~is_query] = 0
     return is_query, sizes
+
+
+def nearest_eligible_m(
+    positions: np.ndarray, sizes: np.ndarray, earlier_positions: np.ndarray | None = None
+) -> np.ndarray:
+    """(N,) planar metres from each submap to the nearest submap it may match: the prefix
+    ``[0, sizes[q])`` of its own sequence and, for a later session, every submap of the
+    earlier ones (``earlier_positions`` (M, 2|3) or poses); inf where there is none. A submap
+    is a *revisit* when this is below the revisit threshold: the one definition the
+    intra-sequence metrics and the closure scoring share."""
+    xy = planar_positions(positions)
+    sizes = np.asarray(sizes, np.int64)
+    out = np.full(xy.shape[0], np.inf)
+    if earlier_positions is not None and len(earlier_positions):
+        from scipy.spatial import cKDTree
+
+        out, _ = cKDTree(planar_positions(earlier_positions)).query(xy, k=1)
+        out = np.asarray(out, np.float64)
+    for q in np.flatnonzero(sizes > 0):
+        own = np.sqrt(((xy[: sizes[q]] - xy[q]) ** 2).sum(axis=1)).min()
+        out[q] = min(out[q], own)
+    return out
 
 
 def intra_top1_from_descriptors(
@@ -200,15 +239,6 @@ def _none_if_nan(value: float) -> float | None:
     return None if value is None or not np.isfinite(value) else float(value)
 
 
-def _nearest_in_prefix(positions: np.ndarray, rows: np.ndarray, sizes: np.ndarray) -> np.ndarray:
-    """Planar distance from each query row to its nearest database submap, (len(rows),)."""
-    out = np.full(rows.size, np.inf)
-    for i, (row, size) in enumerate(zip(rows, sizes[rows])):
-        if size > 0:
-            out[i] = np.sqrt(((positions[:size] - positions[row]) ** 2).sum(axis=1)).min()
-    return out
-
-
 def max_f1(
     top1_distance: np.ndarray,
     correct: np.ndarray,
@@ -276,7 +306,7 @@ def evaluate_intra(
     geo = np.full(rows.size, np.inf)
     has = t1 >= 0
     geo[has] = np.sqrt(((positions[t1[has]] - positions[rows[has]]) ** 2).sum(axis=1))
-    revisit = _nearest_in_prefix(positions, rows, sizes) < threshold_m
+    revisit = nearest_eligible_m(positions, sizes)[rows] < threshold_m
     correct = geo < threshold_m
     num_revisits = int(revisit.sum())
     num_correct = int(correct.sum())
@@ -324,7 +354,7 @@ def intra_recall_vs_threshold(
     is_query, sizes = intra_windows(stamps_s, time_window_s, reference_window=reference_window)
     rows = np.flatnonzero(is_query)
     t1 = np.asarray(top1_index, np.int64)[rows]
-    nearest = _nearest_in_prefix(positions, rows, sizes)
+    nearest = nearest_eligible_m(positions, sizes)[rows]
     geo = np.full(rows.size, np.inf)
     has = t1 >= 0
     geo[has] = np.sqrt(((positions[t1[has]] - positions[rows[has]]) ** 2).sum(axis=1))
@@ -476,6 +506,7 @@ __all__ = [
     'REVISIT_THRESHOLD_M',
     'average_pairs',
     'cosine_distances',
+    'database_sizes',
     'evaluate_inter_pair',
     'evaluate_intra',
     'f1_thresholds',
@@ -485,6 +516,7 @@ __all__ = [
     'intra_top1_from_descriptors',
     'intra_windows',
     'max_f1',
+    'nearest_eligible_m',
     'planar_positions',
     'rank_by_distance',
 ]

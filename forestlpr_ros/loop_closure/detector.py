@@ -20,6 +20,7 @@ import os
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +43,18 @@ logger = logging.getLogger(__name__)
 #: inputs it was not trained on (or of the wrong shape).
 CHECKPOINT_SECTIONS = ('model.', 'bev.')
 _GEOMETRY_CACHE = 64
+#: Re-ranking images kept (a few KB each): the newest entries are the likely candidates.
+_RERANK_CACHE = 4096
+
+
+@dataclass(frozen=True)
+class PreparedSubmap:
+    """A submap through the stages that need no database (:meth:`LoopClosureDetector.prepare`):
+    its (D,) descriptor, verification geometry and the stage times (ms) they took."""
+
+    descriptor: np.ndarray
+    geometry: SubmapGeometry
+    timings_ms: dict[str, float]
 
 
 class LoopClosureDetector:
@@ -101,6 +114,7 @@ class LoopClosureDetector:
         self._database = PlaceDatabase(self.dim, self.identity, config.database)
         self.run_id = 0
         self._geometries: OrderedDict[int, SubmapGeometry] = OrderedDict()
+        self._rerank_images: OrderedDict[int, np.ndarray] = OrderedDict()
         self.last_timings_ms: dict[str, float] = {}
         self.last_decision: PolicyDecision | None = None
         self.last_verification: VerificationResult | None = None
@@ -141,6 +155,7 @@ class LoopClosureDetector:
         self.run_id = 0
         self.policy.reset()
         self._geometries.clear()
+        self._rerank_images.clear()
         self.last_timings_ms = {}
         self.last_decision = None
         self.last_verification = None
@@ -162,6 +177,7 @@ class LoopClosureDetector:
         self.run_id = max(database.run_ids, default=-1) + 1
         self.policy.reset()
         self._geometries.clear()
+        self._rerank_images.clear()
         return database
 
     # -- processing -----------------------------------------------------------------------
@@ -171,39 +187,62 @@ class LoopClosureDetector:
         result = self.preprocessor.run(points)
         return self.extractor.describe(self._bev_slices(result.points, self.config.bev))
 
+    def prepare(self, points: np.ndarray) -> PreparedSubmap:
+        """The per-submap work that needs no database: preprocessing, BEV, descriptor and
+        verification geometry. Bad input raises BadPointCloud."""
+        times = [time.perf_counter()]
+        result = self.preprocessor.run(points)
+        times.append(time.perf_counter())
+        slices = self._bev_slices(result.points, self.config.bev)
+        times.append(time.perf_counter())
+        descriptor = self.extractor.describe(slices)
+        times.append(time.perf_counter())
+        geometry = self._prepare_geometry(result)
+        times.append(time.perf_counter())
+        stages = ('preprocess', 'bev', 'model', 'geometry')
+        timings = {name: (b - a) * 1e3 for name, a, b in zip(stages, times, times[1:])}
+        return PreparedSubmap(np.asarray(descriptor, np.float32), geometry, timings)
+
     def process(
         self, points: np.ndarray, stamp_ns: int, pose: np.ndarray | None = None
     ) -> list[LoopClosure]:
         """Loop closures of the submap ``points`` (N,3) float32 (submap frame) at ``stamp_ns``.
 
         ``pose``: optional (4,4) world_T_submap (odometry), stored for the ratio test and
-        for users. Returns at most one closure: the accepted top-1 or, when verification
-        rejects it, the first of the next ``verification.candidates - 1`` matches under the
-        threshold that verification accepts; unverified when verification is disabled. Bad
-        input raises BadPointCloud; stamps must not go backwards within a run.
-        ``last_timings_ms`` holds the stage times (ms) afterwards.
+        for users. Returns at most one closure: the first of the candidates (the accepted
+        top-1 and the next matches under the threshold, re-ranked by
+        ``verification.rerank_top_k``, at most ``verification.candidates``) that verification
+        accepts; unverified when verification is disabled. Bad input raises BadPointCloud;
+        stamps must not go backwards within a run. ``last_timings_ms`` holds the stage times
+        (ms) afterwards.
         """
-        start = time.perf_counter()
-        stamp_ns = int(stamp_ns)
-        self._check_stamp(stamp_ns)
-        timings = dict.fromkeys(('preprocess', 'bev', 'model', 'search', 'verify'), 0.0)
+        self._check_stamp(int(stamp_ns))
+        return self._match_and_store(self.prepare(points), int(stamp_ns), pose)
+
+    def process_prepared(
+        self, prepared: PreparedSubmap, stamp_ns: int, pose: np.ndarray | None = None
+    ) -> list[LoopClosure]:
+        """:meth:`process` of a submap already through :meth:`prepare` (the evaluation
+        caches those); everything from the database search on is the same code."""
+        self._check_stamp(int(stamp_ns))
+        return self._match_and_store(prepared, int(stamp_ns), pose)
+
+    def _match_and_store(
+        self, prepared: PreparedSubmap, stamp_ns: int, pose: np.ndarray | None
+    ) -> list[LoopClosure]:
+        timings = dict.fromkeys(('preprocess', 'bev', 'model', 'search', 'rerank', 'verify'), 0.0)
+        timings.update(prepared.timings_ms)
+        start = tick = time.perf_counter()
 
         def lap(name: str, since: float) -> float:
             now = time.perf_counter()
             timings[name] = timings.get(name, 0.0) + (now - since) * 1e3
             return now
 
-        tick = start
-        result = self.preprocessor.run(points)
-        tick = lap('preprocess', tick)
-        slices = self._bev_slices(result.points, self.config.bev)
-        tick = lap('bev', tick)
-        descriptor = self.extractor.describe(slices)
-        tick = lap('model', tick)
-        geometry = self._prepare_geometry(result)
-        tick = lap('geometry', tick)
+        geometry = prepared.geometry
+        search_k = max(self.config.database.top_k, self.config.verification.rerank_top_k)
         matches = self._database.search(
-            descriptor, stamp_ns, self.config.database.top_k, run_id=self.run_id
+            prepared.descriptor, stamp_ns, search_k, run_id=self.run_id
         )
         tick = lap('search', tick)
         decision = self.policy.decide(stamp_ns, matches, pose_of=self._database.pose)
@@ -213,7 +252,9 @@ class LoopClosureDetector:
         if decision.accepted and decision.match is not None:
             best = decision.match
             if self.config.verification.enabled:
-                for candidate in self._verification_candidates(best, matches):
+                candidates = self._verification_candidates(best, matches, geometry)
+                tick = lap('rerank', tick)
+                for candidate in candidates:
                     stored = self._geometry(candidate.id)
                     if stored is None:
                         logger.warning(
@@ -229,22 +270,55 @@ class LoopClosureDetector:
                 closures.append(_closure(query_id, stamp_ns, best, None))
             if closures:
                 self.policy.record_published(stamp_ns)
-        added = self._database.add(descriptor, stamp_ns, self.run_id, pose, points=geometry.points)
+        added = self._database.add(
+            prepared.descriptor, stamp_ns, self.run_id, pose, points=geometry.points
+        )
         assert added == query_id
         self._remember(query_id, geometry)
         lap('add', tick)
-        timings['total'] = (time.perf_counter() - start) * 1e3
+        timings['total'] = sum(prepared.timings_ms.values()) + (time.perf_counter() - start) * 1e3
         self.last_timings_ms = timings
         self.last_decision = decision
         self.last_verification = verification
         return closures
 
-    def _verification_candidates(self, best: Match, matches: Sequence[Match]) -> list[Match]:
-        """The accepted top-1, then the next nearest matches under the distance threshold, at
-        most ``verification.candidates`` in all."""
+    def _verification_candidates(
+        self, best: Match, matches: Sequence[Match], geometry: SubmapGeometry | None = None
+    ) -> list[Match]:
+        """The accepted top-1 and the next nearest matches under the distance threshold; the
+        first ``verification.rerank_top_k`` of them re-ranked by band-image correlation
+        with ``geometry`` (the query's; None: no re-ranking); at most
+        ``verification.candidates`` in all."""
+        config = self.config.verification
         threshold = self.config.policy.distance_threshold
-        rest = [m for m in matches if m.id != best.id and m.distance < threshold]
-        return [best, *rest][: self.config.verification.candidates]
+        ordered = [best, *[m for m in matches if m.id != best.id and m.distance < threshold]]
+        if geometry is not None and config.rerank_top_k > 1 and len(ordered) > 1:
+            pool = ordered[: config.rerank_top_k]
+            images = [self._rerank_image(m.id) for m in pool]
+            usable = [i for i, image in enumerate(images) if image is not None]
+            scores = np.full(len(pool), -1.0)
+            scores[usable] = self.verifier.rerank_scores(geometry, [images[i] for i in usable])
+            order = np.argsort(-scores, kind='stable')
+            ordered = [pool[i] for i in order] + ordered[config.rerank_top_k :]
+        return ordered[: config.candidates]
+
+    def _rerank_image(self, entry_id: int) -> np.ndarray | None:
+        """The entry's re-ranking image (cached; rebuilt from the stored geometry)."""
+        cached = self._rerank_images.get(entry_id)
+        if cached is not None:
+            self._rerank_images.move_to_end(entry_id)
+            return cached
+        geometry = self._geometries.get(entry_id)
+        if geometry is None:
+            points = self._database.points(entry_id)
+            if points is None or points.shape[1] != 4:
+                return None
+            geometry = SubmapGeometry.from_array(points)
+        image = self.verifier.rerank_image(geometry)
+        self._rerank_images[entry_id] = image
+        while len(self._rerank_images) > _RERANK_CACHE:
+            self._rerank_images.popitem(last=False)
+        return image
 
     def _check_stamp(self, stamp_ns: int) -> None:
         last = self._database.last_stamp_ns(self.run_id)

@@ -37,6 +37,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -210,6 +211,25 @@ def _correlate(
     return scores, np.stack([shifts[bi], shifts[bj]], axis=1) + offsets
 
 
+def _best_correlations(rotated: np.ndarray, targets: np.ndarray, max_shift: int) -> np.ndarray:
+    """max over angles and shifts |s_i| <= max_shift of the normalised correlation of the
+    rotated query images (A,n,n) with each target (K,n,n): (K,) in [0, 1]. The query spectra
+    are computed once for all targets."""
+    count, n, _ = rotated.shape
+    length = scipy.fft.next_fast_len(n + max_shift + 1, real=True)
+    spectrum_q = np.conj(scipy.fft.rfft2(rotated, s=(length, length)))
+    spectrum_t = scipy.fft.rfft2(targets, s=(length, length))
+    shifts = np.arange(-max_shift, max_shift + 1) % length
+    q_norms = np.linalg.norm(rotated.reshape(count, -1), axis=1)
+    t_norms = np.linalg.norm(targets.reshape(len(targets), -1), axis=1)
+    scores = np.zeros(len(targets))
+    for k in range(len(targets)):
+        corr = scipy.fft.irfft2(spectrum_t[k][None] * spectrum_q, s=(length, length))
+        window = corr[:, shifts][:, :, shifts].reshape(count, -1).max(axis=1)
+        scores[k] = float(np.max(window / np.maximum(q_norms * t_norms[k], 1e-12)))
+    return scores
+
+
 def _elevation(ground: np.ndarray, query_xy: np.ndarray, neighbours: int = 8) -> np.ndarray:
     """Ground elevation (M,) at query_xy (M,2): inverse-square-distance weighted z of the
     ``neighbours`` nearest ground points (G,3) in x-y (the nearest alone when closer than
@@ -353,6 +373,27 @@ class GeometricVerifier:
         score, yaw, translation = float(f_scores[b]), float(local[b]), f_shifts[b] * fine
         yaw = float(np.arctan2(np.sin(yaw), np.cos(yaw)))
         return yaw, translation, score
+
+    # -- re-ranking ----------------------------------------------------------------------
+
+    def rerank_image(self, geometry: SubmapGeometry) -> np.ndarray:
+        """(n,n) unrotated band image at ``rerank_cell`` metres: what :meth:`rerank_scores`
+        compares a query with (small; callers may keep it beside the stored geometry)."""
+        return self._image(geometry, self.config.rerank_cell)
+
+    def rerank_scores(self, query: SubmapGeometry, images: Sequence[np.ndarray]) -> np.ndarray:
+        """(K,) best normalised correlation of ``query``'s band image, rotated through
+        ``rerank_yaw_steps`` angles and shifted up to ``rerank_max_shift`` m, with each of
+        the candidates' :meth:`rerank_image` s: the verification's first stage at a coarse
+        cell, a revisit's offset and without refinement, cheap enough for the top K."""
+        if not len(images):
+            return np.zeros(0)
+        config = self.config
+        cell = config.rerank_cell
+        angles = 2 * np.pi * np.arange(config.rerank_yaw_steps) / config.rerank_yaw_steps
+        rotated = rotated_band_images(*self._cells(query), angles, self.bev.size, cell)
+        max_shift = int(np.ceil(config.rerank_max_shift / cell))
+        return _best_correlations(rotated, np.stack(images), max_shift)
 
     # -- stage 2 and 3 ------------------------------------------------------------------
 
