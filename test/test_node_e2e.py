@@ -45,8 +45,8 @@ def test_lpr_node_closes_the_simulated_revisits_over_dds(tmp_path):
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from std_msgs.msg import Float64MultiArray
 
+    from forestlpr_ros.evaluation.closures import evaluate_closures
     from forestlpr_ros.model.checkpoint import default_checkpoint_path
-    from forestlpr_ros.replay import evaluate_closures
     from forestlpr_ros.ros.messages import decode_loop_closures, ns_to_s
     from forestlpr_ros.ros.player import play_bag
     from forestlpr_ros.ros.session import (

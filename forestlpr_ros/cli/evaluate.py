@@ -18,6 +18,8 @@ EPILOG = """examples:
   forestlpr evaluate --dataset data/sim --time-window-s 100 --methods forestlpr,scancontext --json
   forestlpr evaluate --dataset data/sim --ablation --checkpoint runs/ablation/ --out results/abl
   forestlpr evaluate --dataset data/sim --ablation --checkpoint paper.pt --checkpoint single.pt
+  forestlpr evaluate --dataset data/sim --time-window-s 60 --closures --sessions --no-intra \
+    --no-inter --out results/closures --json
 
 Intra-sequence: every submap at least T s after the start queries the submaps at least T s
 older (--time-window-s, 600 by default; 100 for short sequences); a revisit has a database
@@ -27,6 +29,15 @@ model of --checkpoint, default the shipped weights), scancontext (max height, ra
 scancontext_star (density of the preprocessed cloud), mapclosures (the PyPI library; slow).
 With several checkpoints (or a folder of *.pt, or --ablation) each becomes a row
 forestlpr:<variant>; --ablation evaluates only the model variants unless --methods is given.
+--closures runs each method's whole loop-closure pipeline online, in time order, as lpr_node
+runs it, and scores every published closure: forestlpr (the detector of --checkpoint with its
+configuration, --config / --set applied, database.exclude_recent_s = --time-window-s),
+scancontext (Scan Context retrieval + the same geometric verification), mapclosures (the
+library's own closures and poses). A closure is true when its submaps are closer than
+--threshold-m; recall = revisits (a submap with a true match older than the window) that got
+a true closure / revisits. --sessions adds, per environment, each sequence after the one
+before it (sorted by name) queried against that earlier run's database, as the node does
+after loading it. With --closures and both --no-intra and --no-inter only closures run.
 Outputs are cached in --cache-dir (default <dataset>/.cache/forestlpr), so re-running a report
 is cheap. --out receives report.md, results.json, config.yaml, raw/ and plots/.
 """
@@ -91,6 +102,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action='store_true',
         help="reproduce the Wild-Places script's window off-by-one (see evaluation.metrics)",
     )
+    parser.add_argument(
+        '--closures',
+        action='store_true',
+        help="score the closures each method's pipeline publishes online (forestlpr, "
+        'scancontext, mapclosures of --methods)',
+    )
+    parser.add_argument(
+        '--sessions',
+        action='store_true',
+        help='with --closures: also each later sequence of an environment against the '
+        'database of the one before it',
+    )
     parser.add_argument('--json', action='store_true', help='print the results as one JSON object')
     add_config_options(parser)
     parser.set_defaults(func=run)
@@ -115,7 +138,46 @@ def _link_latest(out_dir: Path) -> None:
         pass
 
 
+def _closure_evaluation(args, names, infos, checkpoints, cache):
+    """The closure pipelines of --methods over the selected sequences (--closures)."""
+    from forestlpr_ros.cli.replay import detector_overrides
+    from forestlpr_ros.errors import BadConfig
+    from forestlpr_ros.evaluation import harness
+    from forestlpr_ros.evaluation.closure_pipelines import (
+        CLOSURE_METHODS,
+        evaluate_closure_pipelines,
+    )
+    from forestlpr_ros.io.dataset import load_sequence
+    from forestlpr_ros.loop_closure.detector import LoopClosureDetector
+
+    chosen = [n for n in names if n in CLOSURE_METHODS]
+    if not chosen:
+        raise BadConfig(f'--closures needs one of {list(CLOSURE_METHODS)!r} in --methods')
+    overrides = detector_overrides(args)
+    overrides.setdefault('database.exclude_recent_s', float(args.time_window_s))
+    checkpoint = checkpoints[0] if checkpoints else None
+    first = LoopClosureDetector.from_checkpoint(checkpoint, overrides=overrides)
+
+    def detector_factory() -> LoopClosureDetector:
+        return LoopClosureDetector(
+            first.config, extractor=first.extractor, identity=first.identity
+        )
+
+    sequences = {harness.sequence_key(i, infos): load_sequence(i) for i in infos}
+    return evaluate_closure_pipelines(
+        sequences,
+        chosen,
+        detector_factory,
+        cache,
+        threshold_m=args.threshold_m,
+        sessions=args.sessions,
+        progress=lambda total, text: harness.progress_bar(total, text, True),
+    )
+
+
 def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
     import numpy as np
 
     from forestlpr_ros.config import save_config
@@ -161,15 +223,22 @@ def run(args: argparse.Namespace) -> int:
         messages.append(message)
         print(f'forestlpr evaluate: {message}', file=sys.stderr)
 
-    evaluation = harness.evaluate(
-        infos,
-        methods,
-        settings,
-        cache=harness.ResultCache(cache_dir),
-        progress=True,
-        log=say,
-    )
-    payload = evaluation.payload()
+    if args.sessions and not args.closures:
+        raise BadConfig('--sessions scores closures: it needs --closures')
+    cache = harness.ResultCache(cache_dir)
+    only_closures = args.closures and args.no_intra and args.no_inter
+    evaluation = None
+    if only_closures:
+        payload = {'settings': dataclasses.asdict(settings)}
+    else:
+        evaluation = harness.evaluate(
+            infos, methods, settings, cache=cache, progress=True, log=say
+        )
+        payload = evaluation.payload()
+    closure_results = None
+    if args.closures:
+        closure_results = _closure_evaluation(args, names, infos, checkpoints, cache)
+        payload.update(closure_results.payload())
     payload['dataset'] = str(args.dataset)
     payload['checkpoints'] = [str(p) for p in checkpoints]
     payload['cache_dir'] = str(cache_dir) if cache_dir else None
@@ -179,7 +248,7 @@ def run(args: argparse.Namespace) -> int:
     atomic_write_text(out_dir / 'report.md', report)
     atomic_write_text(out_dir / 'results.json', json.dumps(payload, indent=1))
     save_config(config, out_dir / 'config.yaml')
-    for method, rows in evaluation.intra.items():
+    for method, rows in (evaluation.intra if evaluation else {}).items():
         for seq, m in rows.items():
             target = out_dir / 'raw' / method.replace(':', '_') / f'{seq.replace("/", "_")}.npz'
             with atomic_open(target) as handle:
@@ -193,9 +262,12 @@ def run(args: argparse.Namespace) -> int:
                     correct=m.correct,
                 )
     if not args.no_plots:
-        from forestlpr_ros.evaluation.plots import write_plots
+        from forestlpr_ros.evaluation.plots import write_closure_plots, write_plots
 
-        write_plots(evaluation, out_dir / 'plots')
+        if evaluation is not None:
+            write_plots(evaluation, out_dir / 'plots')
+        if closure_results is not None:
+            write_closure_plots(closure_results, out_dir / 'plots')
 
     if args.json:
         print_json(payload)

@@ -86,14 +86,11 @@ def run(args: argparse.Namespace) -> int:
 
     from forestlpr_ros.cli.common import print_json
     from forestlpr_ros.errors import BadDataset
+    from forestlpr_ros.evaluation.closure_plots import plot_trajectory
+    from forestlpr_ros.evaluation.closures import evaluate_closures
     from forestlpr_ros.io.bag import bag_topics
     from forestlpr_ros.loop_closure.detector import LoopClosureDetector
-    from forestlpr_ros.replay import (
-        evaluate_closures,
-        plot_trajectory,
-        replay_bag,
-        write_closures_csv,
-    )
+    from forestlpr_ros.replay import replay_bag, write_closures_csv
 
     topics = bag_topics(args.bag)
     if args.topic not in topics:

@@ -388,7 +388,7 @@ class ResultCache:
 # per-sequence outputs
 
 
-def _progress(total: int, desc: str, enabled: bool):
+def progress_bar(total: int, desc: str, enabled: bool):
     """A progress bar on stderr; into a log file (not a terminal) an update every 30 s."""
     import sys
 
@@ -445,7 +445,7 @@ def sequence_outputs(
                 preprocessors[key] = Preprocessor(method.preprocess_config)
     rows: dict[str, list[np.ndarray]] = {method.name: [] for method, _ in todo}
     failures = 0
-    with _progress(len(sequence), f'{sequence.env}/{sequence.name}', progress) as bar:
+    with progress_bar(len(sequence), f'{sequence.env}/{sequence.name}', progress) as bar:
         for start in range(0, len(sequence), BATCH_SUBMAPS):
             indices = range(start, min(start + BATCH_SUBMAPS, len(sequence)))
             clouds = [sequence.load_points(index) for index in indices]
@@ -619,7 +619,7 @@ def _intra_top1(
     }
     cached = cache.load(method.cache_name, _label(sequence) + '__intra', description)
     if cached is None:
-        with _progress(len(sequence), f'mapclosures {sequence.name}', progress) as bar:
+        with progress_bar(len(sequence), f'mapclosures {sequence.name}', progress) as bar:
             top1, distance, inliers = mapclosures_peer.intra_top1(
                 (sequence.load_points(i) for i in range(len(sequence))),
                 sizes,
@@ -667,7 +667,7 @@ def _inter_ranking(
     cached = cache.load(method.cache_name, label, description)
     if cached is None:
         total = len(database) + len(query)
-        with _progress(total, f'mapclosures {query.name} in {database.name}', progress) as bar:
+        with progress_bar(total, f'mapclosures {query.name} in {database.name}', progress) as bar:
             indices, distances = mapclosures_peer.inter_rankings(
                 (database.load_points(i) for i in range(len(database))),
                 len(database),

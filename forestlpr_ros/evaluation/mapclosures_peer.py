@@ -98,14 +98,23 @@ class MapClosuresRun:
     def add_and_match(self, map_id: int, points: np.ndarray) -> list[tuple[int, int]]:
         """Insert map ``map_id`` (> every earlier id) and return its candidates as
         ``[(source_id, inliers), ...]`` sorted by inliers descending, then id ascending."""
+        return [(source, inliers) for source, inliers, _ in self.add_and_close(map_id, points)]
+
+    def add_and_close(self, map_id: int, points: np.ndarray) -> list[tuple[int, int, np.ndarray]]:
+        """:meth:`add_and_match` with each candidate's pose: ``(source_id, inliers,
+        T_source_query (4,4))``, p_source = T @ p_query (the library's pose maps the older
+        map into the query's frame, so it is inverted here)."""
         if map_id <= self._last_id:
             raise ValueError(f'MapClosures ids must increase: {map_id!r} after {self._last_id!r}')
         self._last_id = map_id
         local_map = np.ascontiguousarray(np.asarray(points, np.float64)[:, :3])
         found = self._closures.get_top_k_closures(map_id, local_map, -1)
-        pairs = [(int(c.source_id), int(c.number_of_inliers)) for c in found]
-        pairs.sort(key=lambda pair: (-pair[1], pair[0]))
-        return pairs
+        closures = [
+            (int(c.source_id), int(c.number_of_inliers), np.linalg.inv(np.asarray(c.pose)))
+            for c in found
+        ]
+        closures.sort(key=lambda item: (-item[1], item[0]))
+        return closures
 
 
 def intra_top1(

@@ -6,6 +6,8 @@
   queries that the method accepts at its best-F1 threshold: green dots (queries) and lines (to
   their top-1) for a top-1 within the revisit distance (true), red for one further away
   (false); grey dots: revisits it missed.
+- ``closures_<seq>.png`` (``forestlpr evaluate --closures``): the trajectory with the closures
+  each pipeline published, a panel per method (:mod:`forestlpr_ros.evaluation.closure_plots`).
 - ``r1_vs_distance_<seq>.png``: R@1 against the revisit/correctness distance, 1-10 m (the
   paper's Fig. 6); not necessarily monotonic (the denominator grows too).
 """
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -132,3 +135,39 @@ def write_plots(evaluation: Evaluation, out_dir: str | Path) -> list[Path]:
 
 
 __all__ = ['plot_matches', 'plot_pr_curves', 'plot_r1_vs_distance', 'write_plots']
+
+
+def write_closure_plots(results: Any, out_dir: str | Path) -> list[Path]:
+    """``closures_<seq>.png`` for every sequence (and later session) of a
+    ``closure_pipelines.ClosureEvaluations``."""
+    from forestlpr_ros.evaluation.closure_plots import plot_methods
+
+    out_dir = Path(out_dir)
+    paths = []
+    for rows_of in (results.results, results.sessions):
+        labels = []
+        for rows in rows_of.values():
+            labels += [label for label in rows if label not in labels]
+        for label in labels:
+            runs, earlier = {}, {}
+            sequence = None
+            for method, rows in rows_of.items():
+                if label not in rows:
+                    continue
+                result = rows[label]
+                runs[method] = (result.run.closures, result.evaluation)
+                sequence = result.sequence
+                if result.earlier is not None and result.run.earlier_indices is not None:
+                    earlier[method] = result.earlier.poses[result.run.earlier_indices]
+            path = out_dir / f'closures_{_safe(label)}.png'
+            paths.append(
+                plot_methods(
+                    path,
+                    sequence.stamps_ns,
+                    sequence.poses,
+                    runs,
+                    title=label,
+                    earlier_poses=earlier,
+                )  # fmt: skip
+            )
+    return paths

@@ -69,6 +69,46 @@ def inter_table(inter: Scores) -> str:
     return _table(inter, ('r1', 'mrr'), ('R@1', 'MRR'), '### Inter-sequence (re-localisation)')
 
 
+def _number(value: float | None, digits: int) -> str:
+    return '-' if value is None else f'{value:.{digits}f}'
+
+
+def closure_table(closures: Scores, title: str) -> str:
+    """Markdown table of published closures: a row per method and sequence (precision,
+    recall, closures / false, median pose error, median ms per submap), then the means."""
+    if not closures:
+        return f'{title}\n\n(no results)\n'
+    lines = [
+        title,
+        '',
+        '| Method | Sequence | Precision | Recall | Closures (false) | Revisits found | '
+        'Pose error m / deg | ms per submap |',
+        '|---|---|---|---|---|---|---|---|',
+    ]
+    keys = ('precision', 'recall', 'median_translation_error_m', 'median_rotation_error_deg',
+            'ms_per_submap')  # fmt: skip
+    means = column_means(closures, keys)
+    for method, rows in closures.items():
+        for seq, row in rows.items():
+            lines.append(
+                f'| {method} | {seq} | {_pct(row.get("precision"))} | {_pct(row.get("recall"))} | '
+                f'{row.get("closures")} ({row.get("false")}) | '
+                f'{row.get("revisits_found")} / {row.get("revisits")} | '
+                f'{_number(row.get("median_translation_error_m"), 3)} / '
+                f'{_number(row.get("median_rotation_error_deg"), 2)} | '
+                f'{_number(row.get("ms_per_submap"), 1)} |'
+            )
+        mean = means[method]
+        lines.append(
+            f'| **{method}** | **mean** | {_pct(mean["precision"])} | '
+            f'{_pct(mean["recall"])} | | | '
+            f'{_number(mean["median_translation_error_m"], 3)} / '
+            f'{_number(mean["median_rotation_error_deg"], 2)} | '
+            f'{_number(mean["ms_per_submap"], 1)} |'
+        )
+    return '\n'.join(lines) + '\n'
+
+
 def markdown_report(payload: Mapping[str, Any]) -> str:
     """The whole report from the JSON payload (see :func:`forestlpr_ros.evaluation.harness`)."""
     settings = payload.get('settings', {})
@@ -80,8 +120,25 @@ def markdown_report(payload: Mapping[str, Any]) -> str:
             'values in percent.'
         )
         parts.append('')
-    parts.append(intra_table(payload.get('intra', {})))
-    parts.append(inter_table(payload.get('inter', {})))
+    if 'intra' in payload:
+        parts.append(intra_table(payload.get('intra', {})))
+    if 'inter' in payload:
+        parts.append(inter_table(payload.get('inter', {})))
+    if 'closures' in payload:
+        window = payload.get('closures_settings', {}).get('time_window_s')
+        parts.append(
+            closure_table(
+                payload['closures'],
+                f'### Published loop closures (each pipeline online, {window} s window)',
+            )
+        )
+    if 'closures_sessions' in payload:
+        parts.append(
+            closure_table(
+                payload['closures_sessions'],
+                '### Published loop closures, second session (earlier database loaded)',
+            )
+        )
     points = {m: op for m, op in payload.get('operating_point', {}).items() if op.get('threshold')}
     if points:
         parts += [
@@ -112,4 +169,4 @@ def markdown_report(payload: Mapping[str, Any]) -> str:
     return '\n'.join(parts)
 
 
-__all__ = ['column_means', 'inter_table', 'intra_table', 'markdown_report']
+__all__ = ['closure_table', 'column_means', 'inter_table', 'intra_table', 'markdown_report']
