@@ -305,7 +305,9 @@ class VerificationConfig:
     by the best correlation of their band images with the query's (``rerank_yaw_steps``
     yaws over the full circle, shifts up to ``rerank_max_shift`` m, ``rerank_cell`` m
     cells), so the candidates verified are those whose trunks line up best; 0 or 1 keeps the
-    descriptor's order.
+    descriptor's order. Re-ranked candidates whose correlation is below
+    ``rerank_min_correlation`` are not verified at all (another place: it saves the
+    registration's time).
     """
 
     enabled: bool = True
@@ -314,6 +316,7 @@ class VerificationConfig:
     rerank_cell: float = 1.0
     rerank_yaw_steps: int = 36
     rerank_max_shift: float = 4.0
+    rerank_min_correlation: float = 0.0
     yaw_steps: int = 72
     icp_max_distance: float = 1.0
     icp_iterations: int = 30
@@ -347,6 +350,11 @@ class VerificationConfig:
         _check(
             self.rerank_cell > 0 and self.rerank_max_shift >= 0 and self.rerank_yaw_steps >= 4,
             'verification.rerank_cell must be > 0, rerank_max_shift >= 0, rerank_yaw_steps >= 4',
+        )
+        _check(
+            0.0 <= self.rerank_min_correlation <= 1.0,
+            'verification.rerank_min_correlation must be in [0, 1], '
+            f'got {self.rerank_min_correlation!r}',
         )
         _check(self.yaw_steps >= 4, f'verification.yaw_steps must be >= 4, got {self.yaw_steps!r}')
         _check(

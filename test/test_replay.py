@@ -1,16 +1,15 @@
 """`forestlpr replay`: the detector over a real rosbag2 written in tmp_path, offline; the
-ground-truth scoring by value; the CLI's CSV, JSON and plot."""
+CLI's CSV, JSON and plot (the scoring itself: test_closure_scoring.py)."""
 
 from __future__ import annotations
 
 import json
-import math
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from forestlpr_ros.replay import evaluate_closures, read_closures_csv, revisits
+from forestlpr_ros.evaluation.closures import evaluate_closures
+from forestlpr_ros.replay import read_closures_csv
 
 S = 1_000_000_000
 
@@ -19,40 +18,6 @@ def _pose(x: float, y: float = 0.0) -> np.ndarray:
     pose = np.eye(4)
     pose[:2, 3] = (x, y)
     return pose
-
-
-def test_revisits_respect_the_exclusion_window():
-    stamps = np.array([0, 10, 20, 30, 40], dtype=np.int64) * S
-    positions = np.array([[0, 0, 0], [1, 0, 0], [50, 0, 0], [2.9, 0, 0], [0.5, 0, 0]], float)
-    # window 25 s: submap 3 (t=30) may match 0 (2.9 m: revisit); 4 (t=40) may match 0, 1
-    assert revisits(stamps, positions, exclude_recent_s=25).tolist() == [
-        False, False, False, True, True,
-    ]  # fmt: skip
-    # 3.0 m exactly is not a revisit (strictly closer, as Wild-Places)
-    positions[3, 0] = 3.0
-    assert not revisits(stamps, positions, exclude_recent_s=25)[3]
-    # a submap-count exclusion on top: 4 needs >= 4 submaps back -> only 0
-    assert revisits(stamps, positions, exclude_recent_s=0, exclude_recent_n=4).tolist() == [
-        False, False, False, False, True,
-    ]  # fmt: skip
-
-
-def test_evaluate_closures_counts_true_false_and_found():
-    stamps = np.array([0, 10, 20, 30, 40], dtype=np.int64) * S
-    poses = np.stack([_pose(0), _pose(30), _pose(60), _pose(1), _pose(29)])
-    closure = SimpleNamespace
-    closures = [
-        closure(query_stamp_ns=30 * S, match_stamp_ns=0),  # 1 m: true
-        closure(query_stamp_ns=40 * S, match_stamp_ns=0),  # 29 m: false
-    ]
-    result = evaluate_closures(stamps, poses, closures, exclude_recent_s=25)
-    assert result.revisit.tolist() == [False, False, False, True, True]
-    assert (result.true_closures, result.false_closures) == (1, 1)
-    assert (result.num_revisits, result.found_revisits) == (2, 1)
-    assert result.precision == 0.5 and result.recall == 0.5
-    np.testing.assert_allclose(result.closure_distance_m, [1.0, 29.0])
-    empty = evaluate_closures(stamps, poses, [], exclude_recent_s=25)
-    assert math.isnan(empty.precision) and empty.recall == 0.0
 
 
 @pytest.fixture(scope='module')

@@ -83,6 +83,7 @@ class ClosureRun:
     closures: list[Any]
     ms_per_submap: np.ndarray
     earlier_indices: np.ndarray | None = None
+    stage_ms: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -205,21 +206,23 @@ def run_forestlpr(
             detector = detector_factory()
             detector.load_database(folder)
         earlier_indices = np.flatnonzero(earlier[1].ok)
-    closures, ms = _feed_detector(detector, sequence, prepared)
-    return ClosureRun(closures, ms, earlier_indices)
+    closures, stages = _feed_detector(detector, sequence, prepared)
+    return ClosureRun(closures, stages.get('total', np.zeros(0)), earlier_indices, stages)
 
 
 def _feed_detector(
     detector: LoopClosureDetector, sequence: Sequence, prepared: PreparedSequence
-) -> tuple[list[LoopClosure], np.ndarray]:
+) -> tuple[list[LoopClosure], dict[str, np.ndarray]]:
+    """Closures and per-stage times (ms, one value per processed submap)."""
     closures: list[LoopClosure] = []
-    ms = []
+    stages: dict[str, list[float]] = {}
     for i in range(len(sequence)):
         if not prepared.ok[i]:
             continue
         closures += detector.process_prepared(prepared.prepared(i), int(sequence.stamps_ns[i]))
-        ms.append(detector.last_timings_ms['total'])
-    return closures, np.asarray(ms, np.float64)
+        for stage, value in detector.last_timings_ms.items():
+            stages.setdefault(stage, []).append(value)
+    return closures, {k: np.asarray(v, np.float64) for k, v in stages.items()}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -442,6 +445,11 @@ class ClosureResult:
             'ms_per_submap_p95': round(float(np.percentile(ms, 95)), 2) if ms.size else None,
             'revisits': evaluation.num_revisits,
             'revisits_found': evaluation.found_revisits,
+            'ms_stages': {
+                stage: round(float(np.median(values)), 2)
+                for stage, values in self.run.stage_ms.items()
+                if values.size
+            },
         }
 
 

@@ -287,8 +287,8 @@ class LoopClosureDetector:
     ) -> list[Match]:
         """The accepted top-1 and the next nearest matches under the distance threshold; the
         first ``verification.rerank_top_k`` of them re-ranked by band-image correlation
-        with ``geometry`` (the query's; None: no re-ranking); at most
-        ``verification.candidates`` in all."""
+        with ``geometry`` (the query's; None: no re-ranking), those below
+        ``rerank_min_correlation`` left out; at most ``verification.candidates`` in all."""
         config = self.config.verification
         threshold = self.config.policy.distance_threshold
         ordered = [best, *[m for m in matches if m.id != best.id and m.distance < threshold]]
@@ -299,7 +299,8 @@ class LoopClosureDetector:
             scores = np.full(len(pool), -1.0)
             scores[usable] = self.verifier.rerank_scores(geometry, [images[i] for i in usable])
             order = np.argsort(-scores, kind='stable')
-            ordered = [pool[i] for i in order] + ordered[config.rerank_top_k :]
+            order = order[scores[order] >= config.rerank_min_correlation]
+            ordered = [pool[i] for i in order]
         return ordered[: config.candidates]
 
     def _rerank_image(self, entry_id: int) -> np.ndarray | None:
