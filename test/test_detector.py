@@ -175,3 +175,39 @@ def test_a_rejected_top1_gives_way_to_the_next_candidates(clouds, extractor):
     assert [m.id for m in chosen] == [4, 2, 1]
     with pytest.raises(BadConfig, match='verification.candidates'):
         make_config(**{'verification.candidates': 0})
+
+
+def test_reranking_puts_the_place_that_lines_up_first(clouds, extractor):
+    from forestlpr_ros.database.place_db import Match
+
+    overrides = {'verification.rerank_top_k': 10, 'verification.candidates': 1}
+    detector = LoopClosureDetector(make_config(**overrides), extractor=extractor)
+    detector.process(clouds['other'], 0)
+    detector.process(clouds['place'], 1 * SECOND)
+    query = detector.prepare(clouds['revisit'])
+    # the descriptor ranks the other place first: re-ranking by band correlation swaps them
+    matches = [Match(0, 0.01, 0), Match(1, 0.02, SECOND)]
+    chosen = detector._verification_candidates(matches[0], matches, query.geometry)
+    assert [m.id for m in chosen] == [1]
+    scores = detector.verifier.rerank_scores(
+        query.geometry, [detector._rerank_image(0), detector._rerank_image(1)]
+    )
+    assert scores[1] > scores[0] + 0.1
+    # without re-ranking the descriptor's order stands; a floor drops what does not line up
+    plain = LoopClosureDetector(
+        make_config(**{'verification.candidates': 1}), extractor=extractor
+    )._verification_candidates(matches[0], matches, query.geometry)
+    assert [m.id for m in plain] == [0]
+    strict = with_overrides(detector.config, {'verification.rerank_min_correlation': 0.99})
+    detector.config = strict
+    assert detector._verification_candidates(matches[0], matches, query.geometry) == []
+    # through process_prepared, the node's path from the search on: nothing lines up well
+    # enough to be verified, yet the submap is stored; with the floor at 0 the same revisit
+    # closes with its identical copy (entry 2), the candidate that lines up best
+    closures = detector.process_prepared(query, 10 * SECOND)
+    assert closures == [] and len(detector.database) == 3
+    detector.config = with_overrides(strict, {'verification.rerank_min_correlation': 0.0})
+    (closure,) = detector.process_prepared(detector.prepare(clouds['revisit']), 11 * SECOND)
+    assert closure.match_id == 2 and closure.verified
+    with pytest.raises(BadConfig, match='rerank_min_correlation'):
+        make_config(**{'verification.rerank_min_correlation': 1.5})

@@ -154,3 +154,50 @@ def test_evaluate_model_and_ablation(dataset, tmp_path, capsys):
     assert again['intra']['forestlpr'] == data['intra']['forestlpr:paper']
     assert again['inter']['scancontext_star'] == data['inter']['scancontext_star']
     assert again['timings_s']['describe'] < data['timings_s']['describe'] / 3
+
+
+@pytest.mark.slow
+def test_evaluate_closures_scores_each_pipeline_and_the_second_session(dataset, tmp_path, capsys):
+    out = tmp_path / 'closures'
+    argv = [
+        'evaluate', '--dataset', str(dataset), '--methods', 'forestlpr,scancontext,mapclosures',
+        '--time-window-s', '100', '--closures', '--sessions', '--no-intra', '--no-inter',
+        '--cache-dir', str(tmp_path / 'cache'), '--out', str(out), '--json',
+        '--set', 'verification.rerank_top_k=10',
+    ]  # fmt: skip
+    data = run_json(capsys, argv)
+    assert 'intra' not in data and 'inter' not in data
+    keys = {
+        'precision', 'recall', 'closures', 'false', 'median_translation_error_m',
+        'median_rotation_error_deg', 'ms_per_submap',
+    }  # fmt: skip
+    assert set(data['closures']) == {'forestlpr', 'scancontext', 'mapclosures'}
+    for rows in data['closures'].values():
+        assert set(rows) == {'S-01', 'S-02'}
+        for row in rows.values():
+            assert keys <= set(row)
+            assert row['ms_per_submap'] > 0
+            assert 0 <= row['false'] <= row['closures']
+        # S-01 goes round twice: its second lap revisits the first one
+        assert rows['S-01']['revisits'] > 0
+    verified = data['closures']['scancontext']['S-01']
+    assert verified['closures'] > 0 and verified['precision'] == 1.0 and verified['recall'] > 0
+    assert verified['median_translation_error_m'] < 0.3
+    # the second session: S-02 queries the database of S-01, no time exclusion across runs
+    session = data['closures_sessions']['forestlpr']['S-02 after S-01']
+    assert session['revisits'] == 12 and keys <= set(session)
+    assert data['closures_sessions']['scancontext']['S-02 after S-01']['revisits_found'] > 0
+    assert (out / 'plots' / 'closures_S-01.png').read_bytes()[:4] == b'\x89PNG'
+    assert (out / 'plots' / 'closures_S-02_after_S-01.png').is_file()
+    assert 'Published loop closures' in (out / 'report.md').read_text()
+    # the per-submap work is cached: a second run reads it back and scores the same
+    again = run_json(capsys, argv)
+
+    def scores(payload):
+        return {
+            method: {seq: {k: v for k, v in row.items() if not k.startswith('ms_')}
+                     for seq, row in rows.items()}
+            for method, rows in payload['closures'].items()
+        }  # fmt: skip
+
+    assert scores(again) == scores(data)
