@@ -116,3 +116,22 @@ def test_closures_into_an_earlier_session_are_scored_by_entry_id():
     assert result.closure_true.tolist() == [True, False]
     assert (result.precision, result.recall) == (0.5, 1.0)
     assert result.translation_error_m[0] == pytest.approx(0.0, abs=1e-9)
+
+
+@pytest.mark.parametrize('window_s, last_n', [(0.0, 0), (25.0, 0), (0.0, 3), (15.0, 2)])
+def test_the_scoring_window_is_the_databases(window_s, last_n):
+    """The revisit rule of the scoring and the entries the node's database lets a query
+    match are the same prefix, for the time and the submap-count exclusion alike."""
+    from forestlpr_ros.config import DatabaseConfig
+    from forestlpr_ros.database.place_db import PlaceDatabase
+    from forestlpr_ros.evaluation.metrics import database_sizes
+
+    stamps = np.array([0, 10, 20, 20, 30, 45, 60, 61], dtype=np.int64) * S
+    config = DatabaseConfig(exclude_recent_s=window_s, exclude_recent_n=last_n)
+    database = PlaceDatabase(4, 'test', config)
+    expected = []
+    for stamp in stamps:
+        expected.append(database.eligible_count(int(stamp)))
+        database.add(np.ones(4, np.float32), int(stamp))
+    sizes = database_sizes(stamps / S, window_s, exclude_recent_n=last_n)
+    assert sizes.tolist() == expected

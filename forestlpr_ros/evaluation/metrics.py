@@ -108,16 +108,17 @@ def database_sizes(
     exclude_recent_n: int = 0,
     reference_window: bool = False,
 ) -> np.ndarray:
-    """(N,) int64: submap ``q`` may match the prefix ``[0, size[q])`` of its own sequence, the
-    submaps with ``t <= t_q - T`` and at least ``exclude_recent_n`` submaps older (the rule of
-    ``PlaceDatabase.eligible_ranges``), plus the first newer one when ``reference_window``."""
+    """(N,) int64: submap ``q`` may match the prefix ``[0, size[q])`` of its own sequence: the
+    submaps before it with ``t <= t_q - T`` and at least ``exclude_recent_n`` submaps stamped
+    before it (the rule of ``PlaceDatabase.eligible_ranges``), plus the first newer one when
+    ``reference_window``."""
     stamps_s = _check_stamps(stamps_s)
     sizes = np.searchsorted(stamps_s, stamps_s - time_window_s, side='right').astype(np.int64)
-    positions = np.arange(stamps_s.size)
-    if reference_window:
-        sizes = np.minimum(sizes + 1, positions)
+    order = np.arange(stamps_s.size)
+    sizes = np.minimum(sizes + 1 if reference_window else sizes, order)  # only earlier ones
     if exclude_recent_n:
-        sizes = np.minimum(sizes, np.maximum(positions - int(exclude_recent_n) + 1, 0))
+        before = np.searchsorted(stamps_s, stamps_s, side='left')  # stamped strictly before
+        sizes = np.minimum(sizes, np.maximum(before - int(exclude_recent_n) + 1, 0))
     return sizes
 
 
