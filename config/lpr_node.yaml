@@ -29,6 +29,11 @@ lpr_node:
     verification:
       enabled: true
       candidates: 3
+      rerank_top_k: 0
+      rerank_cell: 1.0
+      rerank_yaw_steps: 36
+      rerank_max_shift: 4.0
+      rerank_min_correlation: 0.0
       yaw_steps: 72
       icp_max_distance: 1.0
       icp_iterations: 30

@@ -1,8 +1,13 @@
 """The one loop-closure code path: points -> preprocessing -> BEV -> model -> database ->
-policy -> geometric verification -> :class:`LoopClosure` records.
+policy -> re-ranking -> geometric verification -> :class:`LoopClosure` records.
 
-The ROS node, ``forestlpr replay`` and the evaluation all call
-:meth:`LoopClosureDetector.process`, so what is measured offline is what runs on the robot.
+The ROS node and ``forestlpr replay`` call :meth:`LoopClosureDetector.process`; the evaluation
+caches :meth:`LoopClosureDetector.prepare` (everything before the database) and calls
+:meth:`LoopClosureDetector.process_prepared`, the same code from the search on, so what is
+measured offline is what runs on the robot. Re-ranking (``verification.rerank_top_k``): the
+descriptor's nearest K are ordered by how well their band images line up with the query's
+under a yaw and shift search (a fraction of a registration's cost), and verified in that
+order: the descriptor finds the neighbourhood, the trunks' layout picks the place.
 Each submap is searched against the database *before* it is added (so it never matches
 itself), then stored with its descriptor, stamp, run id, optional pose and the
 voxel-downsampled geometry that later verifications of it need.
