@@ -61,7 +61,7 @@ database:
   search_scope: all
   threads: 1
 policy:
-  distance_threshold: 0.044
+  distance_threshold: 2.0
   ratio_test: 0.0
   ratio_min_separation_s: 30.0
   min_spacing_s: 0.0
@@ -69,11 +69,11 @@ policy:
 verification:
   enabled: true
   candidates: 3
-  rerank_top_k: 0
+  rerank_top_k: 25
   rerank_cell: 1.0
   rerank_yaw_steps: 36
   rerank_max_shift: 4.0
-  rerank_min_correlation: 0.0
+  rerank_min_correlation: 0.25
   yaw_steps: 72
   icp_max_distance: 1.0
   icp_iterations: 30

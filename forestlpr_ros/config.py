@@ -253,11 +253,15 @@ class PolicyConfig:
     ``ratio_min_separation_s`` apart in time within one run); and at most one published
     closure per ``min_spacing_s`` seconds of query time.
 
-    The default threshold is the shipped weights' max-F1 operating point on the held-out
-    evaluation worlds (``forestlpr evaluate``, all sequences pooled; docs/model_card.md).
+    The default threshold is the shipped pipeline's operating point: the highest recall of
+    published closures at precision 1.0 on the held-out evaluation worlds (``forestlpr
+    evaluate --closures``; docs/model_card.md) came with no descriptor gate at all (2.0): the
+    nearest ``verification.rerank_top_k`` are re-ranked and verified, and verification keeps
+    the output clean. The descriptor's own max-F1 point (0.044) is in the checkpoint's
+    metadata.
     """
 
-    distance_threshold: float = 0.044
+    distance_threshold: float = 2.0
     ratio_test: float = 0.0
     ratio_min_separation_s: float = 30.0
     min_spacing_s: float = 0.0
@@ -312,11 +316,11 @@ class VerificationConfig:
 
     enabled: bool = True
     candidates: int = 3
-    rerank_top_k: int = 0
+    rerank_top_k: int = 25
     rerank_cell: float = 1.0
     rerank_yaw_steps: int = 36
     rerank_max_shift: float = 4.0
-    rerank_min_correlation: float = 0.0
+    rerank_min_correlation: float = 0.25
     yaw_steps: int = 72
     icp_max_distance: float = 1.0
     icp_iterations: int = 30
