@@ -195,7 +195,8 @@ def test_reranking_puts_the_place_that_lines_up_first(clouds, extractor):
     assert scores[1] > scores[0] + 0.1
     # without re-ranking the descriptor's order stands; a floor drops what does not line up
     plain = LoopClosureDetector(
-        make_config(**{'verification.candidates': 1}), extractor=extractor
+        make_config(**{'verification.candidates': 1, 'verification.rerank_top_k': 0}),
+        extractor=extractor,
     )._verification_candidates(matches[0], matches, query.geometry)
     assert [m.id for m in plain] == [0]
     strict = with_overrides(detector.config, {'verification.rerank_min_correlation': 0.99})
