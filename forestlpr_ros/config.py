@@ -269,11 +269,15 @@ class PolicyConfig:
     ``ratio_min_separation_s`` apart in time within one run); and at most one published
     closure per ``min_spacing_s`` seconds of query time.
 
-    The default threshold is the shipped weights' max-F1 operating point on the held-out
-    evaluation worlds (``forestlpr evaluate``, all sequences pooled; docs/model_card.md).
+    The default threshold is the shipped pipeline's operating point: the highest recall of
+    published closures at precision 1.0 on the held-out evaluation worlds (``forestlpr
+    evaluate --closures``; docs/model_card.md) came with no descriptor gate at all (2.0): the
+    nearest ``verification.rerank_top_k`` are re-ranked and verified, and verification keeps
+    the output clean. The descriptor's own max-F1 point (0.044) is in the checkpoint's
+    metadata.
     """
 
-    distance_threshold: float = 0.044
+    distance_threshold: float = 2.0
     ratio_test: float = 0.0
     ratio_min_separation_s: float = 30.0
     min_spacing_s: float = 0.0
@@ -316,10 +320,23 @@ class VerificationConfig:
     ``candidates``: when the accepted top-1 fails verification, the next nearest database
     matches (each still under ``policy.distance_threshold``) are verified in turn, up to this
     many in all; the first one accepted is published.
+
+    ``rerank_top_k``: before that, the nearest K matches under the threshold are re-ranked
+    by the best correlation of their band images with the query's (``rerank_yaw_steps``
+    yaws over the full circle, shifts up to ``rerank_max_shift`` m, ``rerank_cell`` m
+    cells), so the candidates verified are those whose trunks line up best; 0 or 1 keeps the
+    descriptor's order. Re-ranked candidates whose correlation is below
+    ``rerank_min_correlation`` are not verified at all (another place: it saves the
+    registration's time).
     """
 
     enabled: bool = True
     candidates: int = 3
+    rerank_top_k: int = 25
+    rerank_cell: float = 1.0
+    rerank_yaw_steps: int = 36
+    rerank_max_shift: float = 4.0
+    rerank_min_correlation: float = 0.25
     yaw_steps: int = 72
     icp_max_distance: float = 1.0
     icp_iterations: int = 30
@@ -345,6 +362,19 @@ class VerificationConfig:
         )
         _check(
             self.max_offset > 0, f'verification.max_offset must be > 0, got {self.max_offset!r}'
+        )
+        _check(
+            self.rerank_top_k >= 0,
+            f'verification.rerank_top_k must be >= 0, got {self.rerank_top_k!r}',
+        )
+        _check(
+            self.rerank_cell > 0 and self.rerank_max_shift >= 0 and self.rerank_yaw_steps >= 4,
+            'verification.rerank_cell must be > 0, rerank_max_shift >= 0, rerank_yaw_steps >= 4',
+        )
+        _check(
+            0.0 <= self.rerank_min_correlation <= 1.0,
+            'verification.rerank_min_correlation must be in [0, 1], '
+            f'got {self.rerank_min_correlation!r}',
         )
         _check(self.yaw_steps >= 4, f'verification.yaw_steps must be >= 4, got {self.yaw_steps!r}')
         _check(
