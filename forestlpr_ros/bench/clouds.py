@@ -1,6 +1,6 @@
 """Fast, deterministic synthetic forest-like submaps for benchmarks and tests.
 
-A real handheld Wild-Places submap (DESIGN.md §4) has ~300k points, is 60 m across, spans
+A real handheld Wild-Places submap (docs/design.md §4) has ~300k points, is 60 m across, spans
 z from about -2 m to 20 m in the sensor frame and is dominated by close points (median
 horizontal distance from the sensor 6.3 m, 90th percentile 15 m, 99th 26 m). This module
 builds a cloud with the same gross statistics from simple parts, all in numpy:

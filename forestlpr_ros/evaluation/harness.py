@@ -58,7 +58,7 @@ BATCH_SUBMAPS = 8
 
 @dataclass(frozen=True)
 class EvaluationSettings:
-    """The protocol's parameters (DESIGN.md §3)."""
+    """The protocol's parameters (docs/design.md §3)."""
 
     time_window_s: float = 600.0
     threshold_m: float = metrics.REVISIT_THRESHOLD_M

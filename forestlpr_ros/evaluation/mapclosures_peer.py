@@ -49,7 +49,7 @@ ID_GAP = 4
 
 @dataclass(frozen=True)
 class MapClosuresSettings:
-    """MapClosures configuration (DESIGN.md §5) plus the inlier-to-distance constant."""
+    """MapClosures configuration (its authors' settings) plus the inlier-to-distance constant."""
 
     density_map_resolution: float = 0.5
     density_threshold: float = 0.05

@@ -1,6 +1,6 @@
 """The Wild-Places place-recognition metrics, computed exactly as its evaluation scripts do.
 
-Pure numpy. Two protocols (see ``shared/DESIGN.md`` §3):
+Pure numpy. Two protocols (docs/design.md §3):
 
 Intra-sequence (loop closure), one time-ordered sequence:
 
@@ -32,7 +32,7 @@ environment:
 - The top 25 database submaps by descriptor distance are ranked (ties: lower database index
   first). ``R@1`` = fraction of evaluated queries whose rank-1 result is a true match; the
   reciprocal rank is ``1 / rank`` of the first true match in the top 25 and **0 when none of
-  the top 25 is a true match** (DESIGN.md; the Wild-Places script instead averages over the
+  the top 25 is a true match** (docs/design.md; the Wild-Places script instead averages over the
   found queries only, reported here as ``mrr_found_only``). Both are averaged over the pairs.
 
 Descriptor distance: cosine distance ``1 - cos`` between L2-normalised descriptors, which lies

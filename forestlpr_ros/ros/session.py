@@ -4,7 +4,7 @@ lpr_node as a real subprocess, and a listener that collects what the node publis
 The environment keeps DDS on this machine and out of other sessions' way: its own
 ROS_DOMAIN_ID, ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, rmw_fastrtps_cpp, and the package's
 Fast DDS profile (config/fastdds.xml: a 16 MB shared-memory segment and loopback UDP with
-4 MB buffers, without which large submaps are not delivered; DESIGN.md §4). The variables must
+4 MB buffers, without which large submaps are not delivered; docs/design.md §4). The variables must
 be set before ``rclpy.init`` in this process, and are passed to the node's process.
 """
 

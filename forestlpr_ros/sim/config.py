@@ -1,6 +1,6 @@
 """Typed configuration of the forest simulator, and the four presets.
 
-The presets are shaped like the paper's datasets (DESIGN.md §4): ``venman`` (tall, dense
+The presets are shaped like the paper's datasets (docs/design.md §4): ``venman`` (tall, dense
 eucalypt forest, few low bushes, handheld), ``karawatha`` (shorter trees, dense understory,
 handheld), ``anymal`` (medium-height mixed forest with much low vegetation, quadruped) and
 ``botanic`` (short, sparse, park-like, wheeled robot). Units are metres, degrees, seconds and
