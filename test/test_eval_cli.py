@@ -4,9 +4,9 @@ import json
 
 import numpy as np
 import pytest
+from synthetic_forest import loop_trajectory, make_forest, synthetic_sequence
 
 from forestlpr_ros.cli.main import main
-from forestlpr_ros.evaluation.synthetic import loop_trajectory, make_forest, synthetic_sequence
 from forestlpr_ros.io.pcd import write_pcd
 from forestlpr_ros.io.poses import write_poses_csv
 

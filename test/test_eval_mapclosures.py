@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from synthetic_forest import loop_trajectory, make_forest, synthetic_sequence
 
 from forestlpr_ros.evaluation.mapclosures_peer import (
     MapClosuresRun,
@@ -10,7 +11,6 @@ from forestlpr_ros.evaluation.mapclosures_peer import (
     intra_top1,
 )
 from forestlpr_ros.evaluation.metrics import evaluate_inter_pair, evaluate_intra, intra_windows
-from forestlpr_ros.evaluation.synthetic import loop_trajectory, make_forest, synthetic_sequence
 
 
 @pytest.fixture(scope='module')

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from synthetic_forest import loop_trajectory, make_forest, synthetic_sequence
 
 from forestlpr_ros.bench.clouds import forest_like_cloud
 from forestlpr_ros.evaluation.metrics import evaluate_intra, intra_windows
@@ -17,7 +18,6 @@ from forestlpr_ros.evaluation.scancontext import (
     scan_context,
     shift_to_yaw,
 )
-from forestlpr_ros.evaluation.synthetic import loop_trajectory, make_forest, synthetic_sequence
 
 
 def rotate_z(points, degrees):

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from forestlpr_ros.evaluation.closures import evaluate_closures
-from forestlpr_ros.replay import read_closures_csv
+from forestlpr_ros.loop_closure.replay import read_closures_csv
 
 S = 1_000_000_000
 
@@ -55,7 +55,7 @@ def revisit_bag(tmp_path_factory):
 
 def test_replay_bag_finds_the_revisit(checkpoint, revisit_bag):
     from forestlpr_ros.loop_closure.detector import LoopClosureDetector
-    from forestlpr_ros.replay import replay_bag
+    from forestlpr_ros.loop_closure.replay import replay_bag
 
     path, stamps, poses = revisit_bag
     detector = LoopClosureDetector.from_checkpoint(

@@ -175,8 +175,8 @@ def run(args: argparse.Namespace) -> int:
     from forestlpr_ros.errors import BadCheckpoint, ForestLPRError
     from forestlpr_ros.evaluation.closure_plots import plot_trajectory
     from forestlpr_ros.evaluation.closures import evaluate_closures
+    from forestlpr_ros.loop_closure.replay import write_closures_csv
     from forestlpr_ros.model.checkpoint import default_checkpoint_path, load_checkpoint
-    from forestlpr_ros.replay import write_closures_csv
     from forestlpr_ros.ros import qos
     from forestlpr_ros.ros.messages import decode_loop_closures
     from forestlpr_ros.ros.player import play_bag

@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     from forestlpr_ros.evaluation.closures import evaluate_closures
     from forestlpr_ros.io.bag import bag_topics
     from forestlpr_ros.loop_closure.detector import LoopClosureDetector
-    from forestlpr_ros.replay import replay_bag, write_closures_csv
+    from forestlpr_ros.loop_closure.replay import replay_bag, write_closures_csv
 
     topics = bag_topics(args.bag)
     if args.topic not in topics:

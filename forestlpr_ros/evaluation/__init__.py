@@ -9,7 +9,6 @@
 - :mod:`~forestlpr_ros.evaluation.harness`: datasets -> cached per-method outputs -> metrics.
 - :mod:`~forestlpr_ros.evaluation.report` / :mod:`~forestlpr_ros.evaluation.plots`: tables
   (Markdown, JSON) and pictures. ``forestlpr evaluate`` is the command line.
-- :mod:`~forestlpr_ros.evaluation.synthetic`: a tiny synthetic forest loop for tests.
 
 Submodules are imported on use (the harness pulls in torch only for the model).
 """
