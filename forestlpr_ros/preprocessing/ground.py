@@ -254,6 +254,21 @@ def silenced_stdout() -> Iterator[None]:
         os.close(devnull)
 
 
+def _library_csf(config: CSFConfig):
+    """A CSF library instance with ``config``'s settings (the binding spells ``interations``)."""
+    import CSF
+
+    csf = CSF.CSF()
+    params = csf.params
+    params.bSloopSmooth = bool(config.slope_smooth)
+    params.cloth_resolution = float(config.cloth_resolution)
+    params.rigidness = int(config.rigidness)
+    params.time_step = float(config.time_step)
+    params.class_threshold = float(config.class_threshold)
+    params.interations = int(config.iterations)
+    return csf
+
+
 def simulate_cloth(points: np.ndarray, config: CSFConfig) -> Cloth:
     """Run CSF's cloth simulation on ``points`` (N,3) and return the settled cloth.
 
@@ -272,16 +287,7 @@ def simulate_cloth(points: np.ndarray, config: CSFConfig) -> Cloth:
             f'cloth_resolution={config.cloth_resolution!r} m exceeds {MAX_CLOTH_NODES} nodes '
             '(reduce preprocess.crop_radius)'
         )
-    import CSF
-
-    csf = CSF.CSF()
-    params = csf.params
-    params.bSloopSmooth = bool(config.slope_smooth)
-    params.cloth_resolution = float(config.cloth_resolution)
-    params.rigidness = int(config.rigidness)
-    params.time_step = float(config.time_step)
-    params.class_threshold = float(config.class_threshold)
-    params.interations = int(config.iterations)
+    csf = _library_csf(config)
     with _csf_lock, _openmp_threads.limit(config.threads), silenced_stdout():
         csf.setPointCloud(xyz)
         nodes = csf.do_cloth_export()
@@ -378,14 +384,7 @@ def library_ground_mask(points: np.ndarray, config: CSFConfig) -> np.ndarray:
         raise BadPointCloud(f'CSF needs at least 3 finite points (N,3), got shape {xyz.shape!r}')
     import CSF
 
-    csf = CSF.CSF()
-    params = csf.params
-    params.bSloopSmooth = bool(config.slope_smooth)
-    params.cloth_resolution = float(config.cloth_resolution)
-    params.rigidness = int(config.rigidness)
-    params.time_step = float(config.time_step)
-    params.class_threshold = float(config.class_threshold)
-    params.interations = int(config.iterations)
+    csf = _library_csf(config)
     ground, off_ground = CSF.VecInt(), CSF.VecInt()
     with _csf_lock, _openmp_threads.limit(config.threads), silenced_stdout():
         csf.setPointCloud(xyz)
