@@ -22,6 +22,7 @@ from forestlpr_ros.training.data import (
     CachedSequence,
     TrainingSet,
     band_bev_config,
+    decode_bev,
     rotate_images,
     single_variant_config,
     stage_channels,
@@ -243,15 +244,17 @@ def test_positives_by_iou_and_negatives_by_distance(sequences) -> None:
 def test_plans_are_deterministic_and_mine_hard_negatives(sequences) -> None:
     config = tiny_training(batch_size=6, negatives=2, mining_pool=2)
     data = TrainingSet(sequences, config)
-    rows, angles = plan_step(data, config, 1, 7, None)
-    again, angles_again = plan_step(data, config, 1, 7, None)
-    assert np.array_equal(rows, again) and np.array_equal(angles, angles_again)
-    assert not np.array_equal(rows, plan_step(data, config, 1, 8, None)[0])
+    plan = plan_step(data, config, 1, 7, None)
+    rows, angles = plan.indices, plan.angles
+    again = plan_step(data, config, 1, 7, None)
+    assert np.array_equal(rows, again.indices) and np.array_equal(angles, again.angles)
+    assert np.array_equal(plan.seeds, again.seeds) and not plan.places
+    assert not np.array_equal(rows, plan_step(data, config, 1, 8, None).indices)
     assert np.all(np.abs(angles) < math.pi) and np.std(angles) > 0.5
     rng = np.random.default_rng(0)
     descriptors = rng.normal(size=(len(data), 8)).astype(np.float32)
     descriptors /= np.linalg.norm(descriptors, axis=1, keepdims=True)
-    rows, _ = plan_step(data, config, 2, 3, descriptors)
+    rows = plan_step(data, config, 2, 3, descriptors).indices
     for row in rows:
         query, positive, negatives = row[0], row[1], row[2:]
         assert positive in data.positives[query]
@@ -460,7 +463,8 @@ def test_cache_is_built_once_per_dataset_and_configuration(tmp_path) -> None:
     )
     assert [s.label for s in cached] == ['forest/seq01', 'forest/seq02']
     first = cached[0]
-    assert first.slices.shape == (3, 6, 120, 120) and first.slices.dtype == np.float16
+    # uint8 on disk (half of float16): 32 worlds of 200 submaps take 0.55 GB
+    assert first.slices.shape == (3, 6, 120, 120) and first.slices.dtype == np.uint8
     assert np.all(first.valid)
     # channel 0..4 are the model's slices, channel 5 the whole band, as computed directly
     # (cache workers run one OpenMP thread; CSF's result depends slightly on the count)
@@ -472,9 +476,9 @@ def test_cache_is_built_once_per_dataset_and_configuration(tmp_path) -> None:
     finally:
         torch.set_num_threads(threads)
     expected = bev_slices(points, config.bev)
-    assert np.abs(first.slices[1, :5].astype(np.float32) - expected).max() < 2e-3
+    assert np.abs(decode_bev(first.slices[1, :5]) - expected).max() < 0.5 / 255 + 2e-3
     band = bev_slices(points, band_bev_config(config.bev))
-    assert np.abs(first.slices[1, 5:].astype(np.float32) - band).max() < 2e-3
+    assert np.abs(decode_bev(first.slices[1, 5:]) - band).max() < 0.5 / 255 + 2e-3
     assert first.keys(0).size > 100 and np.all(np.diff(first.keys(0)) > 0)
     folders = sorted(p.name for p in cache.iterdir())
     again = load_cached_dataset(tmp_path / 'data', config, cache, voxel_size=2.0, progress=False)

@@ -8,8 +8,11 @@ are written next to the checkpoints as JSON so that a run documents itself.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 from forestlpr_ros.errors import BadConfig
+
+LOSSES = ('triplet', 'multi_similarity', 'infonce')
 
 
 def _check(condition: bool, message: str) -> None:
@@ -21,10 +24,14 @@ def _check(condition: bool, message: str) -> None:
 class TrainingConfig:
     """How the weights are trained (paper Sec. 3.5 and the supplement).
 
-    Steps are optimiser steps of ``batch_size`` triplets; each triplet is one query, one
-    positive and ``negatives`` negatives. Stage 1 trains the extraction block on the single
-    BEV of the whole band (``P`` instead of ``P^w``); stage 2 the full multi-BEV model end to
-    end, initialised from stage 1. A stage with 0 steps is skipped.
+    Steps are optimiser steps. With ``loss='triplet'`` (the paper's) a step is
+    ``batch_size`` triplets, each one query, one positive and ``negatives`` negatives. With a
+    pair loss (``multi_similarity``, ``infonce``) a step is ``batch_size`` places of
+    ``views_per_place`` views each (the place's query and ``views_per_place - 1`` of its
+    positives), and the loss runs over every pair of the batch. Stage 1 trains the
+    extraction block on the single BEV of the whole band (``P`` instead of ``P^w``); stage 2
+    the full multi-BEV model end to end, initialised from stage 1. A stage with 0 steps is
+    skipped.
     """
 
     seed: int = 0
@@ -52,6 +59,25 @@ class TrainingConfig:
     mining_pool: int = 16
     mining_max_samples: int = 0
     rotation_augmentation: bool = True
+    # loss over every pair of P places x K views (batch_size places, views_per_place views)
+    loss: Literal['triplet', 'multi_similarity', 'infonce'] = 'triplet'
+    views_per_place: int = 2
+    temperature: float = 0.07
+    ms_alpha: float = 2.0
+    ms_beta: float = 50.0
+    ms_base: float = 0.5
+    # BEV-space augmentation (all off: the shipped recipe). Shifts of up to shift_m metres
+    # (the range of positives); a sector of occlusion_deg degrees blanked about the sensor
+    # with probability occlusion_probability (a blind sector, people, the robot's body);
+    # occupied cells dropped with probability density_dropout, multiplicative noise of std
+    # density_noise on the rest; each height slice blended with a neighbour by up to
+    # slice_jitter of a slice (a height normalisation a little off).
+    shift_m: float = 0.0
+    occlusion_probability: float = 0.0
+    occlusion_deg: float = 60.0
+    density_dropout: float = 0.0
+    density_noise: float = 0.0
+    slice_jitter: float = 0.0
     # bookkeeping
     checkpoint_every: int = 25
     steps_per_epoch: int = 100
@@ -81,6 +107,32 @@ class TrainingConfig:
         _check(self.steps_per_epoch >= 1, 'steps_per_epoch must be >= 1')
         _check(self.mining_pool >= self.negatives, 'mining_pool must be >= negatives')
         _check(self.num_workers >= 0, 'num_workers must be >= 0')
+        _check(self.loss in LOSSES, f'loss must be one of {LOSSES}, got {self.loss!r}')
+        _check(self.views_per_place >= 2, 'views_per_place must be >= 2 (a positive per place)')
+        _check(self.temperature > 0, f'temperature must be > 0, got {self.temperature!r}')
+        _check(self.ms_alpha > 0 and self.ms_beta > 0, 'ms_alpha and ms_beta must be > 0')
+        _check(self.shift_m >= 0, f'shift_m must be >= 0, got {self.shift_m!r}')
+        for name in ('occlusion_probability', 'density_dropout', 'slice_jitter'):
+            value = getattr(self, name)
+            _check(0 <= value <= 1, f'{name} must be in [0, 1], got {value!r}')
+        _check(0 < self.occlusion_deg <= 360, 'occlusion_deg must be in (0, 360]')
+        _check(self.density_noise >= 0, 'density_noise must be >= 0')
+
+    @property
+    def pair_loss(self) -> bool:
+        """Batches of P places x K views with a loss over every pair (not triplets)."""
+        return self.loss != 'triplet'
+
+    @property
+    def augments(self) -> bool:
+        """Whether any augmentation beyond the z-rotation is on."""
+        return bool(
+            self.shift_m
+            or self.occlusion_probability
+            or self.density_dropout
+            or self.density_noise
+            or self.slice_jitter
+        )
 
     @property
     def total_steps(self) -> int:

@@ -4,7 +4,7 @@ The expensive part of a training sample is its preprocessing (denoise, CSF groun
 segmentation, height normalisation) and BEV rasterisation, so it is done once per dataset and
 configuration and cached as ``.npy`` memory maps::
 
-    <cache_dir>/<key>/<env>__<seq>/slices.npy     (N, S + 1, G, G) float16 in [0, 1]
+    <cache_dir>/<key>/<env>__<seq>/slices.npy     (N, S + 1, G, G) uint8, value / 255
                                   /meta.npz       stamps_ns (N,), poses (N, 4, 4), valid (N,)
                                   /voxels_<v>.npz keys (K,) int64 sorted per submap,
                                                   offsets (N + 1,) int64, for voxel size v m
@@ -13,9 +13,12 @@ Channels ``0..S-1`` are the model's BEV slices (``bev_slices`` with ``config.bev
 ``S`` is the single BEV of the whole band (``bev.num_slices = 1``), stage 1's input and the
 ``single`` ablation's. ``key`` hashes the preprocess and bev sections and the sequence's
 identity (name, submap count, first and last stamp), so a changed configuration or dataset
-never reads stale tensors. A sequence folder appears only once complete (it is written under a
-temporary name and renamed). The voxel sets (for the overlap of positives) need no
-preprocessing; another voxel size only adds a ``voxels_<v>.npz``.
+never reads stale tensors. The images are stored as uint8 (a step of 1/255; 86 KB per
+submap, half of float16), so that the 32+ worlds of a training campaign fit on disk and in
+the page cache; :func:`decode_bev` turns them back into float32. A sequence folder appears
+only once complete (it is written under a temporary name and renamed). The voxel sets (for
+the overlap of positives) need no preprocessing; another voxel size only adds a
+``voxels_<v>.npz``.
 
 Positives follow the paper: voxel IoU of the two clouds aligned with ground-truth poses above
 ``positive_iou`` (IoU, not ``min``). Negatives are submaps further than
@@ -37,17 +40,29 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from forestlpr_ros.config import BevConfig, ForestLPRConfig, config_hash
 from forestlpr_ros.errors import BadDataset, ForestLPRError
 from forestlpr_ros.io.dataset import sequence_identity
+from forestlpr_ros.training.augment import transform_images
 from forestlpr_ros.training.config import TrainingConfig
 from forestlpr_ros.training.overlap import submap_voxel_keys, voxel_iou
 
 logger = logging.getLogger(__name__)
 
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2  # 2: uint8 images (1: float16)
+
+
+def encode_bev(images: np.ndarray) -> np.ndarray:
+    """BEV images in [0, 1] -> uint8 (round to the nearest 1/255)."""
+    return np.clip(np.rint(np.asarray(images, np.float32) * 255.0), 0, 255).astype(np.uint8)
+
+
+def decode_bev(images: np.ndarray) -> np.ndarray:
+    """Cached images (uint8, or float16 / float32 in [0, 1]) -> float32 in [0, 1]."""
+    if images.dtype == np.uint8:
+        return images.astype(np.float32) * np.float32(1.0 / 255.0)
+    return np.asarray(images, np.float32)
 
 
 def band_bev_config(bev: BevConfig) -> BevConfig:
@@ -70,7 +85,7 @@ class CachedSequence:
     stamps_ns: np.ndarray  # (N,) int64
     poses: np.ndarray  # (N, 4, 4) float64 world_T_submap
     valid: np.ndarray  # (N,) bool: preprocessing succeeded
-    slices: np.ndarray  # (N, S + 1, G, G) float16
+    slices: np.ndarray  # (N, S + 1, G, G) uint8 (value / 255) or float16 in [0, 1]
     voxels: np.ndarray  # (K,) int64
     voxel_offsets: np.ndarray  # (N + 1,) int64
 
@@ -111,7 +126,7 @@ def _voxelise_submap(task: tuple[int, np.ndarray]) -> tuple[int, np.ndarray]:
 
 
 def _process_submap(task: tuple[int, np.ndarray]) -> tuple[int, np.ndarray, np.ndarray, bool]:
-    """(index, pose) -> (index, slices (S+1, G, G) float16, voxel keys, valid)."""
+    """(index, pose) -> (index, slices (S+1, G, G) uint8, voxel keys, valid)."""
     from forestlpr_ros.bev import bev_slices
 
     index, pose = task
@@ -129,8 +144,8 @@ def _process_submap(task: tuple[int, np.ndarray]) -> tuple[int, np.ndarray, np.n
         band = bev_slices(result.points, band_bev_config(config.bev))
     except ForestLPRError as err:
         logger.warning('submap %d of %s skipped: %s', index, sequence.name, err)
-        return index, np.zeros((count + 1, grid, grid), np.float16), keys, False
-    stacked = np.concatenate([slices, band], axis=0).astype(np.float16)
+        return index, np.zeros((count + 1, grid, grid), np.uint8), keys, False
+    stacked = encode_bev(np.concatenate([slices, band], axis=0))
     return index, stacked, keys, True
 
 
@@ -236,7 +251,7 @@ def cache_sequence(
         slices = np.lib.format.open_memmap(
             partial / 'slices.npy',
             mode='w+',
-            dtype=np.float16,
+            dtype=np.uint8,
             shape=(count, config.bev.num_slices + 1, grid, grid),
         )
         keys = [np.zeros(0, np.int64)] * count
@@ -409,8 +424,16 @@ class TrainingSet:
         return other_env | (distance > self.config.negative_distance)
 
     def slices(self, sample: int, channels: slice) -> np.ndarray:
-        """Cached BEV images of ``sample``: (C, G, G) float16."""
+        """Cached BEV images of ``sample`` as stored: (C, G, G) uint8 or float16."""
         return self.sequences[self.seq_ids[sample]].slices[self.local_ids[sample], channels]
+
+    def images(self, samples: np.ndarray, channels: slice) -> np.ndarray:
+        """BEV images of ``samples`` (M,): (M, C, G, G) float32 in [0, 1]."""
+        return decode_bev(np.stack([self.slices(int(i), channels) for i in samples]))
+
+    def is_positive(self, a: int, b: int) -> bool:
+        """Whether ``b`` is one of ``a``'s positives or ``a`` one of ``b``'s."""
+        return bool(np.isin(b, self.positives[a]).item() or np.isin(a, self.positives[b]).item())
 
     def summary(self) -> dict[str, Any]:
         """Counts, and how voxel IoU falls with distance (to judge the positive threshold)."""
@@ -448,39 +471,83 @@ def rotate_images(images: torch.Tensor, angles: torch.Tensor) -> torch.Tensor:
     rotation of the image is a rotation of the submap about z, since the grid is centred on
     the sensor; the 60 m disc the preprocessing keeps fits inside the square at every angle.
     """
-    cos, sin = torch.cos(angles), torch.sin(angles)
-    zero = torch.zeros_like(cos)
-    theta = torch.stack(
-        [torch.stack([cos, -sin, zero], dim=1), torch.stack([sin, cos, zero], dim=1)], dim=1
-    )
-    grid = F.affine_grid(theta, list(images.shape), align_corners=False)
-    return F.grid_sample(images, grid, mode='bilinear', padding_mode='zeros', align_corners=False)
+    return transform_images(images, angles)
 
 
-class TripletBatches(torch.utils.data.Dataset):
+@dataclass
+class StepPlan:
+    """What one optimiser step trains on.
+
+    ``indices`` (R, W) int64 samples: a triplet per row (query, positive, negatives) or, with
+    ``places``, a place per row (its query, then ``W - 1`` of its positives); ``angles``
+    (R, W) the z-rotations; ``seeds`` (R, W) the seed of each image's other augmentations.
+    """
+
+    indices: np.ndarray
+    angles: np.ndarray
+    seeds: np.ndarray
+    places: bool = False
+
+    def rows(self, part: slice) -> StepPlan:
+        """The plan of some rows (a rank's share of a distributed step)."""
+        return StepPlan(self.indices[part], self.angles[part], self.seeds[part], self.places)
+
+
+def pair_labels(data: TrainingSet, indices: np.ndarray) -> np.ndarray:
+    """(M, M) int8 labels of the flattened P x K ``indices``: 1 positive pair (same place:
+    the place's query and a positive, or two samples positive to each other), -1 negative
+    pair (``data.negative_mask``), 0 neither (the diagonal, a neighbour below the overlap
+    rule)."""
+    places, views = indices.shape
+    flat = indices.reshape(-1)
+    group = np.repeat(np.arange(places), views)
+    labels = np.zeros((flat.size, flat.size), np.int8)
+    for i, sample in enumerate(flat):
+        labels[i, data.negative_mask(int(sample))[flat]] = -1
+        for j in np.flatnonzero(group == group[i]):
+            if j == i:
+                continue
+            anchor_pair = i % views == 0 or j % views == 0
+            if anchor_pair or flat[i] == flat[j] or data.is_positive(int(flat[i]), int(flat[j])):
+                labels[i, j] = 1
+    return labels
+
+
+class StepBatches(torch.utils.data.Dataset):
     """Step plans -> image tensors, so that loading runs in DataLoader worker processes.
 
-    A plan is ``(indices (B, 2 + k) int64, angles (B, 2 + k) float32)`` (query, positive,
-    negatives per row); item ``n`` is ``images (B * (2 + k), C, G, G) float32`` in [0, 1],
-    rotated by the plan's angles.
+    Item ``n`` is ``(images (R * W, C, G, G) float32 in [0, 1], labels)``, the plan's
+    images augmented; ``labels`` is :func:`pair_labels` (M, M) for a plan of places and an
+    empty tensor for triplets.
     """
 
     def __init__(
-        self, data: TrainingSet, plans: list[tuple[np.ndarray, np.ndarray]], channels: slice
+        self,
+        data: TrainingSet,
+        plans: list[StepPlan],
+        channels: slice,
+        config: TrainingConfig,
+        cell_m: float,
     ) -> None:
         self.data = data
         self.plans = plans
         self.channels = channels
+        self.config = config
+        self.cell_m = cell_m
 
     def __len__(self) -> int:
         return len(self.plans)
 
-    def __getitem__(self, item: int) -> torch.Tensor:
-        indices, angles = self.plans[item]
-        flat = indices.reshape(-1)
-        images = np.stack([self.data.slices(int(i), self.channels) for i in flat])
-        tensor = torch.from_numpy(images.astype(np.float32))
-        rotation = torch.from_numpy(angles.reshape(-1).astype(np.float32))
-        if torch.any(rotation != 0):
-            tensor = rotate_images(tensor, rotation).clamp_(0.0, 1.0)
-        return tensor
+    def __getitem__(self, item: int) -> tuple[torch.Tensor, torch.Tensor]:
+        from forestlpr_ros.training.augment import augment_batch
+
+        plan = self.plans[item]
+        images = self.data.images(plan.indices.reshape(-1), self.channels)
+        tensor = augment_batch(
+            images, plan.angles.reshape(-1), plan.seeds.reshape(-1), self.config, self.cell_m
+        )
+        if plan.places:
+            labels = torch.from_numpy(pair_labels(self.data, plan.indices))
+        else:
+            labels = torch.zeros(0, dtype=torch.int8)
+        return tensor, labels

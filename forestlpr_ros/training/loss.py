@@ -1,7 +1,11 @@
-"""Triplet loss with cosine distance (paper Sec. 3.5).
+"""Metric-learning losses on L2-normalised descriptors.
 
-``L = max(d(G_q, G_p) - d(G_q, G_n) + m, 0)`` with ``d(a, b) = 1 - a . b`` on L2-normalised
-descriptors, averaged over the ``k`` negatives of every triplet and over the batch.
+- The paper's triplet loss (Sec. 3.5): ``L = max(d(G_q, G_p) - d(G_q, G_n) + m, 0)`` with
+  ``d(a, b) = 1 - a . b``, averaged over the ``k`` negatives of every triplet and the batch.
+- Losses over every pair of a batch of P places x K views (``training.loss``): the
+  multi-similarity loss and a supervised InfoNCE with a temperature. A batch of P x K
+  images holds ``P K (K - 1)`` positive and about ``P (P - 1) K^2`` negative pairs, where a
+  triplet batch of the same size holds ``B (1 + k)``.
 """
 
 from __future__ import annotations
@@ -35,3 +39,95 @@ def triplet_loss(
         'active': float((hinge > 0).float().mean().detach()),
     }
     return loss, stats
+
+
+# ---------------------------------------------------------------------------------------------
+# losses over every pair of a P places x K views batch
+
+
+def pair_labels_valid(labels: torch.Tensor) -> None:
+    if labels.ndim != 2 or labels.shape[0] != labels.shape[1]:
+        raise ValueError(f'labels must be (M, M), got {tuple(labels.shape)}')
+
+
+def multi_similarity_loss(
+    descriptors: torch.Tensor,
+    labels: torch.Tensor,
+    *,
+    alpha: float = 2.0,
+    beta: float = 50.0,
+    base: float = 0.5,
+    mining_margin: float = 0.1,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """Multi-similarity loss (Wang et al., CVPR 2019) over all pairs of a batch.
+
+    descriptors (M, D) L2-normalised; labels (M, M) int: 1 positive pair, -1 negative pair,
+    0 neither (a neighbour that is not a positive, or the diagonal). Every anchor weighs its
+    informative pairs by their similarity, so one forward pass teaches from M^2 pairs
+    instead of the B x k of a triplet batch. Pairs are mined as in the paper: negatives
+    more similar than the anchor's hardest positive minus ``mining_margin``, positives less
+    similar than its hardest negative plus ``mining_margin``.
+    """
+    pair_labels_valid(labels)
+    similarity = descriptors @ descriptors.T
+    positive = labels > 0
+    negative = labels < 0
+    detached = similarity.detach()
+    inf = torch.tensor(float('inf'), device=similarity.device)
+    hardest_positive = torch.where(positive, detached, inf).amin(dim=1, keepdim=True)
+    hardest_negative = torch.where(negative, detached, -inf).amax(dim=1, keepdim=True)
+    keep_negative = negative & (detached + mining_margin > hardest_positive)
+    keep_positive = positive & (detached - mining_margin < hardest_negative)
+    anchors = positive.any(dim=1) & negative.any(dim=1)
+    zero = torch.zeros_like(similarity)
+    pos_term = (
+        torch.log1p(
+            torch.where(keep_positive, torch.exp(-alpha * (similarity - base)), zero).sum(dim=1)
+        )
+        / alpha
+    )
+    neg_term = (
+        torch.log1p(
+            torch.where(keep_negative, torch.exp(beta * (similarity - base)), zero).sum(dim=1)
+        )
+        / beta
+    )
+    per_anchor = (pos_term + neg_term)[anchors]
+    loss = per_anchor.mean() if per_anchor.numel() else similarity.sum() * 0.0
+    return loss, _pair_stats(similarity, positive, negative, keep_positive | keep_negative)
+
+
+def info_nce_loss(
+    descriptors: torch.Tensor, labels: torch.Tensor, *, temperature: float = 0.07
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """Supervised contrastive (InfoNCE) loss with a temperature over all pairs of a batch.
+
+    For each anchor and each of its positives: ``-log(exp(s_p / t) / (exp(s_p / t) +
+    sum_n exp(s_n / t)))`` over the anchor's negatives; pairs labelled 0 take no part. The
+    temperature sets how hard the negatives are weighed (small t: the hardest dominate).
+    """
+    pair_labels_valid(labels)
+    similarity = descriptors @ descriptors.T
+    positive = labels > 0
+    negative = labels < 0
+    logits = similarity / temperature
+    neg_inf = torch.tensor(float('-inf'), device=similarity.device)
+    negative_lse = torch.logsumexp(torch.where(negative, logits, neg_inf), dim=1, keepdim=True)
+    # log(exp(l_p) + exp(lse_n)) - l_p for every positive pair
+    per_pair = torch.logaddexp(logits, negative_lse) - logits
+    usable = positive & negative.any(dim=1, keepdim=True)
+    loss = per_pair[usable].mean() if usable.any() else similarity.sum() * 0.0
+    return loss, _pair_stats(similarity, positive, negative, usable)
+
+
+def _pair_stats(
+    similarity: torch.Tensor, positive: torch.Tensor, negative: torch.Tensor, active: torch.Tensor
+) -> dict[str, float]:
+    """Mean positive / negative cosine distances and the fraction of pairs still learning."""
+    distance = 1.0 - similarity.detach()
+    labelled = positive | negative
+    return {
+        'd_pos': float(distance[positive].mean()) if positive.any() else float('nan'),
+        'd_neg': float(distance[negative].mean()) if negative.any() else float('nan'),
+        'active': float(active[labelled].float().mean()) if labelled.any() else 0.0,
+    }

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from forestlpr_ros.training.config import TrainingConfig
-from forestlpr_ros.training.data import TrainingSet, stage_channels
+from forestlpr_ros.training.data import StepPlan, TrainingSet, stage_channels
 
 
 def bf16_available(device: torch.device) -> bool:
@@ -52,7 +52,7 @@ def describe_samples(
     try:
         for start in range(0, samples.size, batch_size):
             chunk = samples[start : start + batch_size]
-            images = np.stack([data.slices(int(i), channels) for i in chunk]).astype(np.float32)
+            images = data.images(chunk, channels)
             with autocast(device, bf16):
                 descriptors = model(torch.from_numpy(images).to(device))
             out.append(torch.nn.functional.normalize(descriptors.float(), dim=-1).cpu().numpy())
@@ -85,8 +85,46 @@ def plan_step(
     stage: int,
     step: int,
     descriptors: np.ndarray | None,
+) -> StepPlan:
+    """The plan of global step ``step``: triplets, or places with a pair loss."""
+    if config.pair_loss:
+        return plan_places(data, config, stage, step, descriptors)
+    return plan_triplets(data, config, stage, step, descriptors)
+
+
+def _angles_and_seeds(
+    rng: np.random.Generator, config: TrainingConfig, shape: tuple[int, ...]
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The triplets of global step ``step``: (indices (B, 2 + k) int64, angles (B, 2 + k)).
+    if config.rotation_augmentation:
+        angles = rng.uniform(-math.pi, math.pi, shape).astype(np.float32)
+    else:
+        angles = np.zeros(shape, np.float32)
+    seeds = rng.integers(0, 2**62, shape, dtype=np.int64)
+    return angles, seeds
+
+
+def _hardest(
+    candidates: np.ndarray, descriptors: np.ndarray | None, anchor: int, pool: int, least: int
+) -> np.ndarray | None:
+    """The ``pool`` candidates most similar to ``anchor`` in descriptor space, or None where
+    there are no descriptors (before the first refresh) or fewer than ``least`` described."""
+    if descriptors is None or not np.all(np.isfinite(descriptors[anchor])):
+        return None
+    described = candidates[np.isfinite(descriptors[candidates, 0])]
+    if described.size < least:
+        return None
+    similarity = descriptors[described] @ descriptors[anchor]
+    return described[np.argsort(-similarity, kind='stable')[:pool]]
+
+
+def plan_triplets(
+    data: TrainingSet,
+    config: TrainingConfig,
+    stage: int,
+    step: int,
+    descriptors: np.ndarray | None,
+) -> StepPlan:
+    """The triplets of global step ``step``: indices (B, 2 + k) int64, angles, seeds.
 
     Row = query, one of its positives (uniform), ``k`` negatives: hard ones (uniform among
     the ``mining_pool`` most similar negatives) when ``descriptors`` (N, D) are given,
@@ -101,16 +139,45 @@ def plan_step(
         rows[r, 0] = query
         rows[r, 1] = rng.choice(data.positives[query])
         negatives = np.flatnonzero(data.negative_mask(int(query)))
-        pool = negatives
-        if descriptors is not None and np.all(np.isfinite(descriptors[query])):
-            described = negatives[np.isfinite(descriptors[negatives, 0])]
-            if described.size >= k:
-                similarity = descriptors[described] @ descriptors[query]
-                hardest = np.argsort(-similarity, kind='stable')[: config.mining_pool]
-                pool = described[hardest]
+        hard = _hardest(negatives, descriptors, int(query), config.mining_pool, k)
+        pool = negatives if hard is None else hard
         rows[r, 2:] = rng.choice(pool, k, replace=pool.size < k)
-    if config.rotation_augmentation:
-        angles = rng.uniform(-math.pi, math.pi, rows.shape).astype(np.float32)
-    else:
-        angles = np.zeros(rows.shape, np.float32)
-    return rows, angles
+    angles, seeds = _angles_and_seeds(rng, config, rows.shape)
+    return StepPlan(rows, angles, seeds)
+
+
+def plan_places(
+    data: TrainingSet,
+    config: TrainingConfig,
+    stage: int,
+    step: int,
+    descriptors: np.ndarray | None,
+) -> StepPlan:
+    """P places x K views for a loss over every pair: indices (P, K), angles, seeds.
+
+    Each row is a place: a query and ``K - 1`` of its positives (uniform, repeated where it
+    has fewer). Every place is a negative of all places before it, so the batch's places
+    are distinct. Once descriptors exist, every second place is drawn among the
+    ``mining_pool`` queries most similar to the previous place: the batch then holds hard
+    negative pairs for every anchor's loss, not only random ones.
+    """
+    rng = np.random.default_rng([config.seed, stage, step, 4])
+    places = config.batch_size_of(stage)
+    views = config.views_per_place
+    rows = np.zeros((places, views), np.int64)
+    allowed = np.ones(len(data), bool)
+    for r in range(places):
+        candidates = data.queries[allowed[data.queries]]
+        if candidates.size == 0:
+            candidates = data.queries
+        if r % 2 == 1:
+            hard = _hardest(candidates, descriptors, int(rows[r - 1, 0]), config.mining_pool, 1)
+            if hard is not None:
+                candidates = hard
+        anchor = int(rng.choice(candidates))
+        positives = data.positives[anchor]
+        rows[r, 0] = anchor
+        rows[r, 1:] = rng.choice(positives, views - 1, replace=positives.size < views - 1)
+        allowed &= data.negative_mask(anchor)
+    angles, seeds = _angles_and_seeds(rng, config, rows.shape)
+    return StepPlan(rows, angles, seeds, places=True)

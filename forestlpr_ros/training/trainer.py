@@ -3,8 +3,9 @@
 Stage 1 trains the extraction block on the single BEV of the whole 1-6 m band (the ``single``
 variant: ``P`` instead of ``P^w``); stage 2 builds the configured multi-BEV model, copies the
 stage-1 weights into it (everything but the interaction's ``W_a``) and trains it end to end.
-Both use the cosine triplet loss with hard negatives from refreshed descriptors and random
-z-rotations.
+Both use the loss of ``training.loss`` (the paper's cosine triplet loss, or a loss over every
+pair of P places x K views) with hard negatives from refreshed descriptors, random
+z-rotations and the configured BEV-space augmentations.
 
 Files in ``out_dir``:
 
@@ -48,12 +49,14 @@ from forestlpr_ros.io.atomic import atomic_write_bytes, atomic_write_text
 from forestlpr_ros.training.config import TrainingConfig
 from forestlpr_ros.training.data import (
     CachedSequence,
+    StepBatches,
+    StepPlan,
     TrainingSet,
-    TripletBatches,
+    decode_bev,
     single_variant_config,
     stage_channels,
 )
-from forestlpr_ros.training.loss import triplet_loss
+from forestlpr_ros.training.loss import info_nce_loss, multi_similarity_loss, triplet_loss
 from forestlpr_ros.training.mining import (
     autocast,
     bf16_available,
@@ -454,6 +457,15 @@ class Trainer:
             self.best_metrics = json.loads(state['best_metrics'])
             if state['descriptors'] is not None:
                 descriptors = state['descriptors'].numpy()
+                if descriptors.shape[0] != len(self.data):
+                    # more worlds since the state was saved: mine afresh at the next refresh
+                    logger.info(
+                        'training set has %d samples, the saved mining descriptors %d: '
+                        'negatives are random until the next refresh',
+                        len(self.data),
+                        descriptors.shape[0],
+                    )
+                    descriptors = None
             logger.info('resuming at step %d of %d', step, cfg.total_steps)
         elif resume:
             logger.info('nothing to resume in %s; starting afresh', self.out_dir)
@@ -511,8 +523,8 @@ class Trainer:
                     for s in range(step, window_end)
                 ]
                 loader = self._loader(plans, channels)
-                for images in loader:
-                    loss, stats = self._train_step(train_model, optimizer, images, step)
+                for images, labels in loader:
+                    loss, stats = self._train_step(train_model, optimizer, images, labels, step)
                     step += 1
                     steps_this_run += 1
                     bar.update()
@@ -557,16 +569,13 @@ class Trainer:
         device_ids = [self.dist.device.index] if self.dist.device.type == 'cuda' else None
         return DistributedDataParallel(model, device_ids=device_ids)
 
-    def _loader(self, plans: list[tuple[np.ndarray, np.ndarray]], channels: slice):
+    def _loader(self, plans: list[StepPlan], channels: slice):
         if self.dist.world_size > 1:
-            plans = [
-                (
-                    idx[self.dist.rank :: self.dist.world_size],
-                    ang[self.dist.rank :: self.dist.world_size],
-                )
-                for idx, ang in plans
-            ]
-        dataset = TripletBatches(self.data, plans, channels)
+            share = slice(self.dist.rank, None, self.dist.world_size)
+            plans = [plan.rows(share) for plan in plans]
+        dataset = StepBatches(
+            self.data, plans, channels, self.training, self.config.bev.resolution
+        )
         workers = self.training.num_workers if len(plans) > 1 else 0
         return torch.utils.data.DataLoader(
             dataset,
@@ -583,19 +592,18 @@ class Trainer:
         model: torch.nn.Module,
         optimizer: torch.optim.Optimizer,
         images: torch.Tensor,
+        labels: torch.Tensor,
         step: int,
     ) -> tuple[float, dict[str, float]]:
         model.train()
         lr = self.learning_rate(step)
         for group in optimizer.param_groups:
             group['lr'] = lr
-        width = 2 + self.training.negatives
         images = images.to(self.dist.device, non_blocking=True)
         with autocast(self.dist.device, self.bf16):
             descriptors = model(images)
         descriptors = torch.nn.functional.normalize(descriptors.float(), dim=-1)
-        descriptors = descriptors.reshape(-1, width, descriptors.shape[-1])
-        loss, stats = triplet_loss(descriptors, self.training.margin)
+        loss, stats = self._loss(descriptors, labels.to(self.dist.device))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.training.grad_clip > 0:
@@ -603,6 +611,20 @@ class Trainer:
         optimizer.step()
         stats['lr'] = lr
         return float(loss.detach()), stats
+
+    def _loss(
+        self, descriptors: torch.Tensor, labels: torch.Tensor
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """The configured loss of one step's descriptors (M, D)."""
+        cfg = self.training
+        if cfg.loss == 'multi_similarity':
+            return multi_similarity_loss(
+                descriptors, labels, alpha=cfg.ms_alpha, beta=cfg.ms_beta, base=cfg.ms_base
+            )
+        if cfg.loss == 'infonce':
+            return info_nce_loss(descriptors, labels, temperature=cfg.temperature)
+        width = 2 + cfg.negatives
+        return triplet_loss(descriptors.reshape(-1, width, descriptors.shape[-1]), cfg.margin)
 
     def _record(self, step: int, stage: int, loss: float, stats: dict[str, float]) -> None:
         if not self.history or self.history[-1].get('closed', True):
@@ -684,15 +706,15 @@ def _describe_array(
     batch_size: int = 16,
     bf16: bool = False,
 ) -> np.ndarray:
-    """Cached images (N, S + 1, G, G) float16 (a memory map) -> (N, D) float32 descriptors of
-    ``channels``, eval mode, a batch at a time."""
+    """Cached images (N, S + 1, G, G) uint8 or float16 (a memory map) -> (N, D) float32
+    descriptors of ``channels``, eval mode, a batch at a time."""
     device = next(model.parameters()).device
     was_training = model.training
     model.eval()
     try:
         out = []
         for i in range(0, images.shape[0], batch_size):
-            batch = np.asarray(images[i : i + batch_size, channels], np.float32)
+            batch = decode_bev(images[i : i + batch_size, channels])
             with autocast(device, bf16):
                 descriptors = model(torch.from_numpy(batch).to(device))
             descriptors = torch.nn.functional.normalize(descriptors.float(), dim=-1)
