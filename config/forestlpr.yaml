@@ -36,6 +36,7 @@ bev:
   num_slices: 5
 model:
   variant: paper
+  stem: patch
   image_size: 480
   patch_size: 16
   embed_dim: 384

@@ -177,6 +177,9 @@ class ModelConfig:
     """The ForestLPR network (paper preset by default; see forestlpr_ros.model.presets)."""
 
     variant: Literal['paper', 'single', 'concat', 'maxpool', 'no_interaction'] = 'paper'
+    # 'patch': DeiT's patch embedding (the paper's); 'conv': a small convolutional stem with
+    # the same token grid (forestlpr_ros.model.network.ConvStem)
+    stem: Literal['patch', 'conv'] = 'patch'
     image_size: int = 480
     patch_size: int = 16
     embed_dim: int = 384
@@ -196,6 +199,9 @@ class ModelConfig:
         _check(
             self.embed_dim % self.num_heads == 0,
             'model.embed_dim must be a multiple of model.num_heads',
+        )
+        _check(
+            self.stem in ('patch', 'conv'), f"model.stem must be 'patch' or 'conv': {self.stem!r}"
         )
         _check(len(self.levels) >= 1, 'model.levels must name at least one layer')
         _check(

@@ -241,3 +241,41 @@ def test_no_interaction_equals_paper_with_equal_weights():
     plain.load_state_dict(paper.state_dict())
     with torch.no_grad():
         torch.testing.assert_close(plain(bev_batch()), paper(bev_batch()), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize('patch_size', [8, 10, 5])
+def test_conv_stem_keeps_the_token_grid_and_the_rest_of_the_network(patch_size):
+    """stem='conv' replaces only the patch projection: same tokens, levels, aggregation."""
+    from forestlpr_ros.model.network import ConvStem
+
+    size = patch_size * 4
+    config = tiny(stem='conv', image_size=size, patch_size=patch_size)
+    model = build_model(config, 5, seed=0).eval()
+    patch = build_model(tiny(image_size=size, patch_size=patch_size), 5, seed=0)
+    assert isinstance(model.backbone.patch_embed.proj, ConvStem)
+    assert model.num_patches == patch.num_patches == 16
+    images = model.images(bev_batch(2, 5, size))
+    grid = model.backbone.patch_embed.proj(images)
+    assert grid.shape == (10, 32, 4, 4)
+    with torch.no_grad():
+        out = model(bev_batch(2, 5, size))
+    assert out.shape == (2, 16)
+    torch.testing.assert_close(out.norm(dim=1), torch.ones(2))
+    stem_keys = {k for k in model.state_dict() if 'patch_embed' in k}
+    assert stem_keys and all(k.startswith('backbone.patch_embed.proj.layers.') for k in stem_keys)
+    others = {k for k in model.state_dict() if 'patch_embed' not in k}
+    assert others == {k for k in patch.state_dict() if 'patch_embed' not in k}
+    # the stem's output reaches every token, and gradients reach the stem
+    model.train()
+    model(bev_batch(2, 5, size)).sum().backward()
+    assert all(
+        p.grad is not None and p.grad.abs().sum() > 0
+        for p in model.parameters()
+        if p.requires_grad and p.ndim > 1
+    )
+
+
+def test_presets_keep_the_patch_embedding_and_a_wrong_stem_is_refused():
+    assert model_preset('paper').stem == 'patch' and model_preset('cpu').stem == 'patch'
+    with pytest.raises(BadConfig, match='model.stem'):
+        tiny(stem='resnet')

@@ -550,3 +550,208 @@ def test_cache_key_tells_worlds_with_equal_names_and_stamps_apart(tmp_path) -> N
     seed_a, seed_b = world('seed_a', 100), world('seed_b', 120)
     assert sequence_cache_key(seed_a, config) == sequence_cache_key(world('seed_a', 100), config)
     assert sequence_cache_key(seed_a, config) != sequence_cache_key(seed_b, config)
+
+
+# ---------------------------------------------------------------------------------------------
+# the campaign's levers: pair losses over P places x K views, BEV augmentation
+
+
+def _unit(*angles: float) -> torch.Tensor:
+    return torch.tensor([[math.cos(a), math.sin(a)] for a in angles])
+
+
+def test_multi_similarity_loss_matches_hand_computation() -> None:
+    from forestlpr_ros.training.loss import multi_similarity_loss
+
+    # two places of two views; place 0 views at 0 and 0.4 rad, place 1 at 1.0 and 1.2 rad
+    descriptors = _unit(0.0, 0.4, 1.0, 1.2)
+    labels = torch.tensor(
+        [[0, 1, -1, -1], [1, 0, -1, -1], [-1, -1, 0, 1], [-1, -1, 1, 0]], dtype=torch.int8
+    )
+    alpha, beta, base, margin = 2.0, 50.0, 0.5, 0.1
+    loss, stats = multi_similarity_loss(
+        descriptors, labels, alpha=alpha, beta=beta, base=base, mining_margin=margin
+    )
+    sim = (descriptors @ descriptors.T).numpy()
+    expected = []
+    for i in range(4):
+        pos = [j for j in range(4) if labels[i, j] > 0]
+        neg = [j for j in range(4) if labels[i, j] < 0]
+        hardest_pos, hardest_neg = min(sim[i, pos]), max(sim[i, neg])
+        keep_neg = [j for j in neg if sim[i, j] + margin > hardest_pos]
+        keep_pos = [j for j in pos if sim[i, j] - margin < hardest_neg]
+        term = math.log1p(sum(math.exp(-alpha * (sim[i, j] - base)) for j in keep_pos)) / alpha
+        term += math.log1p(sum(math.exp(beta * (sim[i, j] - base)) for j in keep_neg)) / beta
+        expected.append(term)
+    assert float(loss) == pytest.approx(float(np.mean(expected)), rel=1e-5)
+    assert stats['d_pos'] == pytest.approx(float(1 - np.mean([sim[0, 1], sim[2, 3]])), rel=1e-5)
+    # well separated places with tight views: nothing is mined, the loss is 0
+    apart, _ = multi_similarity_loss(_unit(0.0, 0.01, 3.0, 3.01), labels)
+    assert float(apart) == 0.0
+    # the closer the other place, the larger the loss
+    near, _ = multi_similarity_loss(_unit(0.0, 0.2, 0.3, 0.5), labels)
+    assert float(near) > float(loss)
+
+
+def test_info_nce_loss_matches_hand_computation_and_ignores_unlabelled_pairs() -> None:
+    from forestlpr_ros.training.loss import info_nce_loss
+
+    descriptors = _unit(0.0, 0.3, 1.0, 2.0)
+    labels = torch.tensor(
+        [[0, 1, -1, 0], [1, 0, -1, -1], [-1, -1, 0, 0], [0, -1, 0, 0]], dtype=torch.int8
+    )
+    t = 0.1
+    loss, _ = info_nce_loss(descriptors, labels, temperature=t)
+    sim = (descriptors @ descriptors.T).numpy()
+    terms = []
+    for i, j in ((0, 1), (1, 0)):
+        negatives = [n for n in range(4) if labels[i, n] < 0]
+        positive = math.exp(sim[i, j] / t)
+        terms.append(
+            -math.log(positive / (positive + sum(math.exp(sim[i, n] / t) for n in negatives)))
+        )
+    assert float(loss) == pytest.approx(float(np.mean(terms)), rel=1e-5)
+    # anchor 1 has sample 3 as a negative: moving it close raises the loss
+    moved, _ = info_nce_loss(_unit(0.0, 0.3, 1.0, 0.05), labels, temperature=t)
+    assert float(moved) > float(loss)
+    # anchor 0 has sample 3 unlabelled: alone, its loss does not see it move
+    only_anchor_0 = torch.tensor(
+        [[0, 1, -1, 0], [0, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0]], dtype=torch.int8
+    )
+    a, _ = info_nce_loss(descriptors, only_anchor_0, temperature=t)
+    b, _ = info_nce_loss(_unit(0.0, 0.3, 1.0, 0.05), only_anchor_0, temperature=t)
+    assert float(a) == pytest.approx(float(b), rel=1e-6)
+
+
+def test_place_plans_hold_distinct_places_with_positive_views(sequences) -> None:
+    from forestlpr_ros.training.data import pair_labels
+
+    config = tiny_training(loss='multi_similarity', batch_size=3, views_per_place=3)
+    data = TrainingSet(sequences, config)
+    plan = plan_step(data, config, 1, 5, None)
+    assert plan.places and plan.indices.shape == (3, 3) == plan.seeds.shape
+    again = plan_step(data, config, 1, 5, None)
+    assert np.array_equal(plan.indices, again.indices)
+    assert np.array_equal(plan.seeds, again.seeds)
+    anchors = plan.indices[:, 0]
+    for r, row in enumerate(plan.indices):
+        assert all(view in data.positives[row[0]] for view in row[1:])
+        for earlier in anchors[:r]:
+            assert data.negative_mask(int(earlier))[row[0]]  # places are distinct
+    labels = pair_labels(data, plan.indices)
+    assert labels.shape == (9, 9) and np.all(np.diag(labels) == 0)
+    assert np.array_equal(labels, labels.T)
+    flat = plan.indices.reshape(-1)
+    for i in range(9):
+        for j in range(9):
+            if i // 3 != j // 3:
+                assert labels[i, j] == (-1 if data.negative_mask(int(flat[i]))[flat[j]] else 0)
+            elif i != j and (i % 3 == 0 or j % 3 == 0):
+                assert labels[i, j] == 1  # a place's query and its positives
+    # with descriptors the second place is among the most similar queries to the first
+    rng = np.random.default_rng(0)
+    descriptors = rng.normal(size=(len(data), 8)).astype(np.float32)
+    descriptors /= np.linalg.norm(descriptors, axis=1, keepdims=True)
+    hard = plan_step(data, dataclasses.replace(config, mining_pool=3), 2, 5, descriptors)
+    first, second = hard.indices[0, 0], hard.indices[1, 0]
+    candidates = data.queries[data.negative_mask(int(first))[data.queries]]
+    closest = candidates[np.argsort(-(descriptors[candidates] @ descriptors[first]))[:3]]
+    assert second in closest
+
+
+def test_augmentations_do_what_they_say_and_are_seeded() -> None:
+    from forestlpr_ros.training.augment import augment_batch, degrade
+
+    grid = 120
+    images = np.zeros((1, 5, grid, grid), np.float32)
+    images[0, :, 60, 90] = 1.0  # a trunk 15 m east of the sensor (0.5 m cells)
+    images[0, 2, 30:90, 30:90] = 0.5
+    angles = np.zeros(1, np.float32)
+    seeds = np.array([7], np.int64)
+    # a shift of exactly 4 m moves the trunk by 8 cells (none of the others are on)
+    shifted = augment_batch(images, angles, seeds, tiny_training(shift_m=4.0), cell_m=0.5).numpy()[
+        0, 0
+    ]
+    rows, cols = np.nonzero(shifted > 0.05)
+    centre = np.array(
+        [
+            np.average(rows, weights=shifted[rows, cols]),
+            np.average(cols, weights=shifted[rows, cols]),
+        ]
+    )
+    moved = np.hypot(centre[0] - 60, centre[1] - 90) * 0.5
+    assert 0.0 < moved <= 4.0 + 0.5
+    same = augment_batch(images, angles, seeds, tiny_training(shift_m=4.0), cell_m=0.5)
+    assert np.array_equal(same.numpy()[0, 0], shifted)  # seeded: the same image again
+    # a 90-degree sector is blanked about the sensor with probability 1
+    occluded = degrade(
+        images[0],
+        np.random.default_rng(3),
+        tiny_training(occlusion_probability=1.0, occlusion_deg=90.0),
+    )
+    blanked = (images[0, 2] > 0) & (occluded[2] == 0)
+    assert 0.2 < blanked.sum() / (images[0, 2] > 0).sum() < 0.3
+    # density dropout removes about that fraction of occupied cells, noise keeps [0, 1]
+    thinned = degrade(images[0], np.random.default_rng(4), tiny_training(density_dropout=0.3))
+    kept = (thinned[2] > 0).sum() / (images[0, 2] > 0).sum()
+    assert 0.65 < kept < 0.75
+    noisy = degrade(images[0], np.random.default_rng(5), tiny_training(density_noise=0.2))
+    assert noisy.min() >= 0.0 and noisy.max() <= 1.0 and np.std(noisy[2][images[0, 2] > 0]) > 0.05
+    # slice jitter blends a slice with a neighbour: mass moves between slices, none is made
+    jittered = degrade(images[0], np.random.default_rng(6), tiny_training(slice_jitter=0.5))
+    assert not np.allclose(jittered[1], images[0, 1]) or not np.allclose(jittered[3], images[0, 3])
+    assert jittered[2].sum() <= images[0, 2].sum() + 1e-3
+    # the band (one channel) has no neighbour slice: jitter leaves it alone
+    band = degrade(images[0, :1], np.random.default_rng(6), tiny_training(slice_jitter=0.5))
+    assert np.array_equal(band, images[0, :1])
+
+
+def test_pair_loss_run_with_augmentation_trains_and_resumes_exactly(tmp_path, sequences) -> None:
+    levers = dict(
+        loss='infonce',
+        views_per_place=2,
+        shift_m=2.0,
+        occlusion_probability=0.5,
+        density_dropout=0.1,
+        density_noise=0.1,
+        slice_jitter=0.3,
+    )
+    training = tiny_training(stage1_steps=2, stage2_steps=2, **levers)
+    _trainer(tmp_path, sequences, training, 'straight').run()
+    metrics = json.loads((tmp_path / 'straight' / 'metrics.json').read_text())
+    assert all(np.isfinite(e['loss']) and e['loss'] > 0 for e in metrics['history'])
+    resumed = dataclasses.replace(training, num_workers=1)
+    assert _trainer(tmp_path, sequences, resumed, 'resumed').run(stop_after=3)['stopped']
+    _trainer(tmp_path, sequences, resumed, 'resumed').run(resume=True)
+    a = torch.load(tmp_path / 'straight' / 'train_state.pt', weights_only=True)
+    b = torch.load(tmp_path / 'resumed' / 'train_state.pt', weights_only=True)
+    for key, value in a['model'].items():
+        assert torch.equal(value, b['model'][key]), key
+
+
+def test_resume_on_more_worlds_mines_afresh(tmp_path, sequences) -> None:
+    """A campaign resumes on the worlds simulated since: the old mining descriptors (of
+    fewer samples) are dropped, not indexed out of range."""
+    from forestlpr_ros.training.trainer import Trainer
+
+    training = tiny_training(stage1_steps=2, stage2_steps=3, mining_refresh_steps=2)
+    _trainer(tmp_path, sequences, training, 'grow').run(stop_after=3)
+    more = TrainingSet(sequences, training)  # all three sequences now
+    trainer = Trainer(
+        tiny_config(), training, more, sequences[1:2], tmp_path / 'grow', progress=False
+    )
+    assert trainer.run(resume=True)['step'] == 5
+    state = torch.load(tmp_path / 'grow' / 'train_state.pt', weights_only=True)
+    assert state['descriptors'] is None or state['descriptors'].shape[0] == len(more)
+
+
+def test_learning_curve_of_a_run_has_steps_minutes_and_recall(tmp_path, sequences) -> None:
+    from forestlpr_ros.training.curves import learning_curve, main
+
+    _trainer(tmp_path, sequences, tiny_training(), 'curve').run()
+    rows = learning_curve(tmp_path / 'curve')
+    assert [r['step'] for r in rows] == [2, 4] and [r['stage'] for r in rows] == [1, 2]
+    assert rows[0]['wall_min'] <= rows[1]['wall_min']
+    assert all(0.0 <= r['intra_r1'] <= 100.0 for r in rows)
+    assert main([str(tmp_path / 'curve'), '--json']) == 0
+    assert main([str(tmp_path / 'missing')]) == 2

@@ -20,11 +20,17 @@ EPILOG = """examples:
       --init-from results/train_cpu/stage1.pt      # ablation sharing the stage-1 weights
   torchrun --nproc-per-node 4 -m forestlpr_ros.cli.main train --dataset DIR --out DIR
 
-Stage 1 trains on the single BEV of the whole band, stage 2 the multi-BEV model end to end
-(initialised from stage 1). Every --checkpoint-every steps the state is saved; --resume
-continues from it. best.pt (best validation score), last.pt, stage1.pt, train_config.json and
-metrics.json are written to --out. BEV tensors are cached in --cache-dir per dataset and
-configuration.
+  forestlpr train --dataset DIR --out DIR --loss multi_similarity --views-per-place 3 \
+      --shift-m 3 --occlusion-probability 0.5 --set model.stem=conv   # campaign levers
+
+--loss triplet (default, the paper's) or a loss over every pair of --batch-size places x
+--views-per-place views (multi_similarity, infonce with --temperature). --shift-m,
+--occlusion-probability, --density-dropout, --density-noise and --slice-jitter augment the
+BEV images (all off by default). Stage 1 trains on the single BEV of the whole band, stage 2
+the multi-BEV model end to end (initialised from stage 1). Every --checkpoint-every steps
+the state is saved; --resume continues from it. best.pt (best validation score), last.pt,
+stage1.pt, train_config.json and metrics.json are written to --out. BEV tensors are cached
+in --cache-dir per dataset and configuration.
 """
 
 # CLI flag -> TrainingConfig field
@@ -47,6 +53,14 @@ _TRAINING_FLAGS = {
     'val_time_window_s': float,
     'num_workers': int,
     'threads': int,
+    'loss': str,
+    'views_per_place': int,
+    'temperature': float,
+    'shift_m': float,
+    'occlusion_probability': float,
+    'density_dropout': float,
+    'density_noise': float,
+    'slice_jitter': float,
 }
 
 

@@ -27,6 +27,13 @@ global descriptor ``(B, D)``:
    its input at ``eps`` so that ``x ** p`` is defined; LayerNorm'd tokens have negative
    entries, which therefore contribute ``eps`` (see :class:`GeM`).
 
+Stem (``config.stem``): ``patch`` is DeiT's patch embedding (one ``p x p`` stride-``p``
+convolution), the paper's. ``conv`` replaces it by :class:`ConvStem`, a few small
+convolutions that reach the same token grid; early convolutions make a ViT trained from
+scratch far less data-hungry (Xiao et al., "Early convolutions help transformers see
+better", NeurIPS 2021), the case of the ``cpu`` preset, which has no ImageNet weights to
+start from. Tokens, levels, interaction and aggregation are unchanged.
+
 Variants (``config.variant``, paper Table 4 ablation):
 
 - ``paper``: the above.
@@ -116,6 +123,32 @@ def merge_slices(slices: torch.Tensor) -> torch.Tensor:
     return (merged - low) / (high - low).clamp(min=1e-12)
 
 
+class ConvStem(nn.Module):
+    """``(M, 3, H, W)`` -> ``(M, C, H / p, W / p)``: the patch embedding's output grid.
+
+    A 3 x 3 stride-2 convolution to C / 8 channels, a 3 x 3 convolution to C / 4, then a
+    ``p / 2`` stride-``p / 2`` convolution to C (an odd patch: 3 x 3 stride 1, then ``p`` x
+    ``p`` stride ``p``), GELU between. Widths stay small so that the stem costs about a
+    tenth of the 12 transformer layers at the ``cpu`` preset's 144 tokens.
+    """
+
+    def __init__(self, in_channels: int, embed_dim: int, patch_size: int) -> None:
+        super().__init__()
+        narrow, middle = max(embed_dim // 8, 8), max(embed_dim // 4, 8)
+        first_stride = 2 if patch_size % 2 == 0 else 1
+        last = patch_size // first_stride
+        self.layers = nn.Sequential(
+            nn.Conv2d(in_channels, narrow, 3, stride=first_stride, padding=1),
+            nn.GELU(),
+            nn.Conv2d(narrow, middle, 3, stride=1, padding=1),
+            nn.GELU(),
+            nn.Conv2d(middle, embed_dim, last, stride=last),
+        )
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.layers(images)
+
+
 class ForestLPR(nn.Module):
     """BEV slices ``(B, S, H, W)`` float32 in [0, 1] -> descriptors ``(B, D)``, unit L2 norm.
 
@@ -152,6 +185,10 @@ class ForestLPR(nn.Module):
             mlp_ratio=config.mlp_ratio,
             qkv_bias=True,
         )
+        if config.stem == 'conv':
+            self.backbone.patch_embed.proj = ConvStem(
+                BACKBONE_CHANNELS, config.embed_dim, config.patch_size
+            )
         token_dim = config.embed_dim * len(self.levels)
         if config.variant in ('paper', 'no_interaction'):
             self.interaction: MultiBevInteraction | None = MultiBevInteraction(

@@ -17,7 +17,8 @@ Files in ``out_dir``:
 - ``best.pt``: the final stage's checkpoint with the best validation score (mean of intra
   R@1 and inter R@1 on the validation sequences); ``last.pt``: the final weights.
 - ``train_config.json``: training and pipeline configuration, data summary;
-  ``metrics.json``: per-epoch history and the best validation metrics.
+  ``metrics.json``: per-epoch history (loss, validation, ``wall_s`` since the run began,
+  summed over resumed invocations: the learning curve) and the best validation metrics.
 
 Under ``torchrun`` (``WORLD_SIZE`` > 1) every rank takes its share of each step's triplets
 and DistributedDataParallel averages the gradients (NCCL on GPUs, gloo on CPUs); rank 0
@@ -360,66 +361,14 @@ class Trainer:
     def validate(self, model: torch.nn.Module, stage: int) -> dict[str, Any]:
         """Intra R@1 per validation sequence and inter R@1 per environment; ``score`` is the
         mean of the two means (whichever exist)."""
-        from forestlpr_ros.evaluation import metrics
-
-        if not self.val_sequences:
-            return {'score': None}
-        channels = self.channels(stage)
-        descriptors = []
-        for sequence in self.val_sequences:
-            descriptors.append(
-                _describe_array(_unwrap(model), sequence.slices, channels, bf16=self.bf16)
-            )
-        intra, inter = {}, {}
-        for sequence, desc in zip(self.val_sequences, descriptors):
-            stamps_s = sequence.stamps_ns * 1e-9
-            top1, dist = metrics.intra_top1_from_descriptors(
-                desc, stamps_s, self.training.val_time_window_s
-            )
-            result = metrics.evaluate_intra(
-                sequence.poses,
-                stamps_s,
-                top1,
-                dist,
-                time_window_s=self.training.val_time_window_s,
-                threshold_m=self.training.val_threshold_m,
-            )
-            if np.isfinite(result.r1):
-                intra[sequence.label] = {'r1': result.r1, 'f1': result.f1}
-        envs = sorted({s.env for s in self.val_sequences})
-        for env in envs:
-            members = [i for i, s in enumerate(self.val_sequences) if s.env == env]
-            pairs = []
-            for q in members:
-                for d in members:
-                    if q == d:
-                        continue
-                    ranked, _ = metrics.inter_rankings_from_descriptors(
-                        descriptors[q], descriptors[d]
-                    )
-                    pairs.append(
-                        metrics.evaluate_inter_pair(
-                            self.val_sequences[q].poses,
-                            self.val_sequences[d].poses,
-                            ranked,
-                            threshold_m=self.training.val_threshold_m,
-                        )
-                    )
-            averaged = metrics.average_pairs(pairs)
-            if averaged['r1'] is not None:
-                inter[env] = {'r1': averaged['r1'], 'mrr': averaged['mrr']}
-        parts = []
-        intra_r1 = float(np.mean([v['r1'] for v in intra.values()])) if intra else None
-        inter_r1 = float(np.mean([v['r1'] for v in inter.values()])) if inter else None
-        parts = [v for v in (intra_r1, inter_r1) if v is not None]
-        return {
-            'score': float(np.mean(parts)) if parts else None,
-            'intra_r1': intra_r1,
-            'intra_f1': float(np.mean([v['f1'] for v in intra.values()])) if intra else None,
-            'inter_r1': inter_r1,
-            'intra': intra,
-            'inter': inter,
-        }
+        return validation_metrics(
+            _unwrap(model),
+            self.val_sequences,
+            self.channels(stage),
+            time_window_s=self.training.val_time_window_s,
+            threshold_m=self.training.val_threshold_m,
+            bf16=self.bf16,
+        )
 
     # -- the loop --------------------------------------------------------------------------
 
@@ -471,6 +420,9 @@ class Trainer:
             logger.info('nothing to resume in %s; starting afresh', self.out_dir)
         self._write_reports()
         started = time.monotonic()
+        # wall seconds of the earlier invocations of a resumed run (the learning curve's x)
+        self._wall_before = max((e.get('wall_s', 0.0) for e in self.history), default=0.0)
+        self._started = started
         steps_this_run = 0
         model: torch.nn.Module | None = None
         optimizer: torch.optim.Optimizer | None = None
@@ -637,6 +589,7 @@ class Trainer:
         entry['active_sum'] += stats['active']
         entry['step'] = step
         entry['lr'] = stats['lr']
+        entry['wall_s'] = round(self._wall_before + time.monotonic() - self._started, 1)
 
     def _end_epoch(self, model: torch.nn.Module, stage: int, step: int) -> None:
         entry = self.history[-1] if self.history else {'steps': 0}
@@ -724,4 +677,70 @@ def _describe_array(
     return np.concatenate(out, axis=0)
 
 
-__all__ = ['Distributed', 'Trainer', 'describe_samples', 'transfer_weights']
+def validation_metrics(
+    model: torch.nn.Module,
+    sequences: list[CachedSequence],
+    channels: slice,
+    *,
+    time_window_s: float,
+    threshold_m: float,
+    bf16: bool = False,
+) -> dict[str, Any]:
+    """The Wild-Places protocol on cached sequences: intra R@1 and max F1 per sequence,
+    inter R@1 and MRR per environment (every ordered pair of its sequences, top 25);
+    ``score`` is the mean of the intra and inter mean R@1 (whichever exist)."""
+    from forestlpr_ros.evaluation import metrics
+
+    if not sequences:
+        return {'score': None}
+    descriptors = [_describe_array(model, s.slices, channels, bf16=bf16) for s in sequences]
+    intra, inter = {}, {}
+    for sequence, desc in zip(sequences, descriptors):
+        stamps_s = sequence.stamps_ns * 1e-9
+        top1, dist = metrics.intra_top1_from_descriptors(desc, stamps_s, time_window_s)
+        result = metrics.evaluate_intra(
+            sequence.poses,
+            stamps_s,
+            top1,
+            dist,
+            time_window_s=time_window_s,
+            threshold_m=threshold_m,
+        )
+        if np.isfinite(result.r1):
+            intra[sequence.label] = {'r1': result.r1, 'f1': result.f1}
+    for env in sorted({s.env for s in sequences}):
+        members = [i for i, s in enumerate(sequences) if s.env == env]
+        pairs = []
+        for q in members:
+            for d in members:
+                if q == d:
+                    continue
+                ranked, _ = metrics.inter_rankings_from_descriptors(descriptors[q], descriptors[d])
+                pairs.append(
+                    metrics.evaluate_inter_pair(
+                        sequences[q].poses, sequences[d].poses, ranked, threshold_m=threshold_m
+                    )
+                )
+        averaged = metrics.average_pairs(pairs)
+        if averaged['r1'] is not None:
+            inter[env] = {'r1': averaged['r1'], 'mrr': averaged['mrr']}
+    intra_r1 = float(np.mean([v['r1'] for v in intra.values()])) if intra else None
+    inter_r1 = float(np.mean([v['r1'] for v in inter.values()])) if inter else None
+    parts = [v for v in (intra_r1, inter_r1) if v is not None]
+    return {
+        'score': float(np.mean(parts)) if parts else None,
+        'intra_r1': intra_r1,
+        'intra_f1': float(np.mean([v['f1'] for v in intra.values()])) if intra else None,
+        'inter_r1': inter_r1,
+        'intra': intra,
+        'inter': inter,
+    }
+
+
+__all__ = [
+    'Distributed',
+    'Trainer',
+    'describe_samples',
+    'transfer_weights',
+    'validation_metrics',
+]
