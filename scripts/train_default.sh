@@ -8,6 +8,9 @@
 #   scripts/train_default.sh train      # only training (resumes a stopped run)
 #   scripts/train_default.sh evaluate   # evaluation tables + yaw invariance
 #   scripts/train_default.sh ablation   # ablation variants (ABLATION_VARIANTS, default single)
+#   scripts/train_default.sh levers     # the campaign's short lever runs -> results/levers.md
+#   scripts/train_default.sh worlds     # simulate the campaign's 32+ worlds in the background
+#   scripts/train_default.sh campaign   # the campaign recipe on every finished world (--resume)
 #
 # Sized for a 2-core CPU. Measured 2026-12-15 (the ablation run, same recipe, beside an
 # evaluation): simulating the train, validation and evaluation worlds 7 min (two processes),
@@ -22,6 +25,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 PY=${PY:-.venv/bin/python}
+# CPU-heavy steps run at the lowest priority: the machine is shared with interactive work
+NICE=${NICE:-nice -n 19}
 DATA=${DATA:-results/sim_data}         # gitignored (results/); ~1.5 GB
 RUNS=${RUNS:-results/train}            # run folders (checkpoints, metrics)
 CACHE=${CACHE:-$DATA/.bev_cache}
@@ -37,7 +42,15 @@ EVAL_SUBMAPS=${EVAL_SUBMAPS:-200}       # 200: >= 45 intra revisits per sequence
 TIME_WINDOW_S=${TIME_WINDOW_S:-30}
 STAGE1_STEPS=${STAGE1_STEPS:-200}
 STAGE2_STEPS=${STAGE2_STEPS:-100}
-FL="$PY -m forestlpr_ros.cli.main"
+FL="$NICE $PY -m forestlpr_ros.cli.main"
+# The campaign's worlds: 8 seeds per preset = 32 training worlds, each with 3 sequences (the
+# base route at month 0, reversed at month 6, the alternative route at month 14).
+CAMPAIGN_SEEDS=${CAMPAIGN_SEEDS:-"101 102 103 104 105 106 107 108"}
+CAMPAIGN_SEQUENCES=${CAMPAIGN_SEQUENCES:-3}
+CAMPAIGN_SUBMAPS=${CAMPAIGN_SUBMAPS:-100}
+LEVER_STEPS=${LEVER_STEPS:-150}
+CAMPAIGN_STAGE1_STEPS=${CAMPAIGN_STAGE1_STEPS:-600}
+CAMPAIGN_STAGE2_STEPS=${CAMPAIGN_STAGE2_STEPS:-400}
 STEP=${1:-all}
 
 simulate() {  # preset seed sequences submaps out  (writes <out>/<preset>/<seq>/...)
@@ -80,6 +93,87 @@ TRAIN_HP=(--batch-size 8 --stage2-batch-size 4 --negatives 3 --margin 0.2
   --mining-refresh-steps 50 --train-set mining_max_samples=400
   --checkpoint-every 25 --steps-per-epoch 50 --val-time-window-s "$TIME_WINDOW_S"
   --num-workers 1 --threads 2 --seed 0)
+
+# -- the training campaign (issue 12) ---------------------------------------------------------
+
+worlds_now() {  # every campaign world, in the foreground; finished worlds are skipped
+  for seed in $CAMPAIGN_SEEDS; do
+    for preset in $PRESETS; do
+      simulate "$preset" "$seed" "$CAMPAIGN_SEQUENCES" "$CAMPAIGN_SUBMAPS" \
+        "$DATA/train/${preset}_s$seed"
+    done
+  done
+}
+
+worlds() {  # the same in the background, so that training can run meanwhile
+  mkdir -p "$DATA"
+  nohup "$0" worlds-now > "$DATA/worlds.log" 2>&1 &
+  echo "simulating the campaign worlds in the background (pid $!, log $DATA/worlds.log)"
+}
+
+finished_worlds() {  # --dataset of every campaign world whose simulation has finished
+  local args=()
+  for seed in $CAMPAIGN_SEEDS; do
+    for preset in $PRESETS; do
+      local dir="$DATA/train/${preset}_s$seed"
+      if [ -f "$dir/.done_${preset}_s$seed" ]; then args+=(--dataset "$dir"); fi
+    done
+  done
+  echo "${args[@]}"
+}
+
+val_args() {
+  for preset in $PRESETS; do echo --val-dataset "$DATA/val/${preset}_s$VAL_SEED"; done
+}
+
+# Levers, each a short stage-1 run on the shipped run's data (TRAIN_SEEDS) with the same
+# images per step (40): the paper's triplets (8 x (1 + 1 + 3)) against a loss over every
+# pair of 20 places x 2 views, then augmentation, then the convolutional stem.
+LEVER_COMMON=(--stage2-steps 0 --lr-stage1 1e-4 --positive-iou 0.5 --voxel-size 2.0
+  --train-set positive_search_radius=5.0 --negative-distance 25
+  --mining-refresh-steps 50 --train-set mining_max_samples=400
+  --checkpoint-every 25 --steps-per-epoch 25 --val-time-window-s "$TIME_WINDOW_S"
+  --num-workers 1 --threads 2 --seed 0)
+AUGMENT=(--shift-m 3 --occlusion-probability 0.5 --density-dropout 0.1 --density-noise 0.1
+  --slice-jitter 0.3)
+declare -A LEVERS=(
+  [triplet]="--batch-size 8 --negatives 3 --margin 0.2"
+  [multi_similarity]="--loss multi_similarity --batch-size 20 --views-per-place 2"
+  [infonce]="--loss infonce --batch-size 20 --views-per-place 2 --temperature 0.07"
+  [multi_similarity_aug]="--loss multi_similarity --batch-size 20 --views-per-place 2 ${AUGMENT[*]}"
+  [multi_similarity_aug_conv]="--loss multi_similarity --batch-size 20 --views-per-place 2 ${AUGMENT[*]} --set model.stem=conv"
+)
+LEVER_ORDER=${LEVER_ORDER:-"triplet multi_similarity infonce multi_similarity_aug multi_similarity_aug_conv"}
+
+levers() {
+  local runs=()
+  for lever in $LEVER_ORDER; do
+    # shellcheck disable=SC2046,SC2086
+    $FL train $(train_args) --cache-dir "$CACHE" --out "$RUNS/lever_$lever" --preset cpu \
+      --stage1-steps "$LEVER_STEPS" "${LEVER_COMMON[@]}" ${LEVERS[$lever]} --resume --no-progress
+    runs+=("$RUNS/lever_$lever")
+  done
+  mkdir -p results
+  $PY -m forestlpr_ros.training.curves "${runs[@]}" > results/levers.md
+  cat results/levers.md
+}
+
+# The campaign recipe (the levers that moved the curve): multi-similarity over 20 places x 2
+# views, BEV augmentation, the convolutional stem; both stages; on every finished world.
+CAMPAIGN_HP=(--loss multi_similarity --batch-size 20 --stage2-batch-size 8 --views-per-place 2
+  "${AUGMENT[@]}" --set model.stem=conv
+  --lr-stage1 1e-4 --lr-stage2 5e-5 --positive-iou 0.5 --voxel-size 2.0
+  --train-set positive_search_radius=5.0 --negative-distance 25
+  --mining-refresh-steps 50 --train-set mining_max_samples=400
+  --checkpoint-every 25 --steps-per-epoch 50 --val-time-window-s "$TIME_WINDOW_S"
+  --num-workers 1 --threads 2 --seed 0)
+
+campaign() {
+  # shellcheck disable=SC2046
+  $FL train $(finished_worlds) $(val_args) --cache-dir "$CACHE" --out "$RUNS/campaign" \
+    --preset cpu --stage1-steps "$CAMPAIGN_STAGE1_STEPS" \
+    --stage2-steps "$CAMPAIGN_STAGE2_STEPS" "${CAMPAIGN_HP[@]}" --resume --no-progress
+}
 
 train() {
   # shellcheck disable=SC2046
@@ -132,6 +226,10 @@ case "$STEP" in
   train) train ;;
   evaluate) evaluate ;;
   ablation) ablation ;;
+  levers) levers ;;
+  worlds) worlds ;;
+  worlds-now) worlds_now ;;
+  campaign) campaign ;;
   all) data; train; evaluate; ablation ;;
-  *) echo "usage: $0 [all|data|train|evaluate|ablation]" >&2; exit 2 ;;
+  *) echo "usage: $0 [all|data|train|evaluate|ablation|levers|worlds|campaign]" >&2; exit 2 ;;
 esac

@@ -755,3 +755,73 @@ def test_learning_curve_of_a_run_has_steps_minutes_and_recall(tmp_path, sequence
     assert all(0.0 <= r['intra_r1'] <= 100.0 for r in rows)
     assert main([str(tmp_path / 'curve'), '--json']) == 0
     assert main([str(tmp_path / 'missing')]) == 2
+
+
+@pytest.mark.slow
+def test_heldout_scores_come_from_the_pipelines_descriptors(tmp_path, capsys) -> None:
+    """The campaign's quick scoring reads the BEV cache: its descriptors are those of the
+    node's path (preprocess, BEV, DescriptorExtractor) up to the cache's 1/255 rounding, for a
+    multi-slice and a band checkpoint, and it reports the protocol's metrics."""
+    from forestlpr_ros.bev import bev_slices
+    from forestlpr_ros.config import with_overrides
+    from forestlpr_ros.evaluation.synthetic import loop_trajectory, make_forest
+    from forestlpr_ros.evaluation.synthetic import synthetic_sequence as synthetic_clouds
+    from forestlpr_ros.io.dataset import find_sequences, load_sequence
+    from forestlpr_ros.io.pcd import write_pcd
+    from forestlpr_ros.io.poses import write_poses_csv
+    from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
+    from forestlpr_ros.model.inference import DescriptorExtractor
+    from forestlpr_ros.model.network import build_model
+    from forestlpr_ros.preprocessing import Preprocessor
+    from forestlpr_ros.training.data import load_cached_dataset
+    from forestlpr_ros.training.heldout import checkpoint_channels
+    from forestlpr_ros.training.heldout import main as heldout_main
+    from forestlpr_ros.training.trainer import _describe_array
+
+    root = tmp_path / 'data'
+    forest = make_forest(seed=2)
+    for name, (count, laps, seed) in {'S-01': (16, 2, 0), 'S-02': (8, 1, 1)}.items():
+        stamps_ns, poses = loop_trajectory(count, laps=laps, seed=seed)
+        clouds = synthetic_clouds(forest, stamps_ns, poses, seed=seed, num_points=20_000)
+        folder = root / 'grove' / name
+        (folder / 'Clouds').mkdir(parents=True)
+        for stamp, cloud in zip(stamps_ns, clouds):
+            write_pcd(folder / 'Clouds' / f'{stamp}.pcd', cloud)
+        write_poses_csv(folder / 'poses.csv', stamps_ns, poses)
+    config = with_overrides(
+        ForestLPRConfig(model=TINY_MODEL), {'preprocess.csf.cloth_resolution': 1.0}
+    )
+    paper, single = tmp_path / 'paper.pt', tmp_path / 'single.pt'
+    save_checkpoint(paper, build_model(config.model, 5, seed=0), config)
+    band = single_variant_config(config)
+    save_checkpoint(single, build_model(band.model, 1, seed=1), band)
+    cache = tmp_path / 'bev'
+    code = heldout_main(
+        ['--dataset', str(root), '--cache-dir', str(cache), '--time-window-s', '5',
+         '--checkpoint', str(paper), '--checkpoint', str(single)]
+    )  # fmt: skip
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    scores = json.loads(captured.out)
+    for path in (paper, single):
+        result = scores[str(path)]
+        assert set(result['intra']) == {'grove/S-01'} and set(result['inter']) == {'grove'}
+        assert 0 <= result['intra_r1'] <= 1 and 0 <= result['inter_r1'] <= 1
+    sequences = load_cached_dataset(root, config, cache, voxel_size=2.0, progress=False)
+    raw = load_sequence(find_sequences(root / 'grove' / 'S-01')[0])
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the cache workers
+    try:
+        points = [Preprocessor(config.preprocess).run(raw.load_points(i)).points for i in range(4)]
+    finally:
+        torch.set_num_threads(threads)
+    for path in (paper, single):
+        loaded = load_checkpoint(path)
+        channels = checkpoint_channels(loaded.config, config)
+        cached = _describe_array(loaded.model, sequences[0].slices[:4], channels)
+        extractor = DescriptorExtractor(loaded.model, loaded.config, precision='fp32')
+        direct = extractor.describe_batch([bev_slices(p, loaded.config.bev) for p in points])
+        cosine = np.sum(cached * np.asarray(direct), axis=1)
+        assert np.all(cosine > 0.999), (path.name, cosine)
+    with pytest.raises(BadCheckpoint, match='neither'):
+        checkpoint_channels(with_overrides(config, {'bev.num_slices': 3}), config)
