@@ -825,3 +825,19 @@ def test_heldout_scores_come_from_the_pipelines_descriptors(tmp_path, capsys) ->
         assert np.all(cosine > 0.999), (path.name, cosine)
     with pytest.raises(BadCheckpoint, match='neither'):
         checkpoint_channels(with_overrides(config, {'bev.num_slices': 3}), config)
+
+
+def test_a_run_is_lengthened_by_resuming_with_more_steps(tmp_path, sequences) -> None:
+    short = tiny_training(stage1_steps=2, stage2_steps=0)
+    assert _trainer(tmp_path, sequences, short, 'long').run()['step'] == 2
+    longer = dataclasses.replace(short, stage1_steps=4)
+    summary = _trainer(tmp_path, sequences, longer, 'long').run(resume=True)
+    assert summary['step'] == 4
+    metrics = json.loads((tmp_path / 'long' / 'metrics.json').read_text())
+    assert [e['step'] for e in metrics['history']] == [2, 4]
+    # into stage 2, then a stage 1 that would cover the saved stage-2 step is refused
+    two = dataclasses.replace(longer, stage2_steps=2)
+    assert _trainer(tmp_path, sequences, two, 'long').run(resume=True, stop_after=1)['step'] == 5
+    wrong = dataclasses.replace(two, stage1_steps=8)
+    with pytest.raises(BadCheckpoint, match='stage 1'):
+        _trainer(tmp_path, sequences, wrong, 'long').run(resume=True)

@@ -259,11 +259,14 @@ class Trainer:
 
     def _identity(self) -> str:
         """What a saved state must match to be resumed: the descriptor-relevant sections and
-        every training field except those that do not change the result."""
+        every training field except those that do not change the result so far. The step
+        counts are not part of it: a campaign lengthens a run by resuming it with more steps
+        (the learning-rate schedule of the remaining steps follows the new length)."""
         training = {
             k: v
             for k, v in dataclasses.asdict(self.training).items()
-            if k not in ('num_workers', 'threads', 'checkpoint_every')
+            if k
+            not in ('num_workers', 'threads', 'checkpoint_every', 'stage1_steps', 'stage2_steps')
         }
         payload = json.dumps(training, sort_keys=True).encode()
         return (
@@ -431,6 +434,11 @@ class Trainer:
             return self._summary(step, started)
         if state is not None:
             model_stage = int(state['stage'])
+            if model_stage > cfg.stage_of(step):
+                raise BadCheckpoint(
+                    f'training state {str(self.state_path)!r} is in stage 2 at step {step}, '
+                    f'but stage1_steps={cfg.stage1_steps} puts that step in stage 1'
+                )
             model = self.build_model(model_stage).to(self.dist.device)
             model.load_state_dict(state['model'])
             optimizer = self._optimizer(model)
