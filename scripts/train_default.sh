@@ -31,6 +31,7 @@ DATA=${DATA:-results/sim_data}         # gitignored (results/); ~1.5 GB
 RUNS=${RUNS:-results/train}            # run folders (checkpoints, metrics)
 CACHE=${CACHE:-$DATA/.bev_cache}
 PRESETS=${PRESETS:-"venman karawatha anymal botanic"}
+VAL_PRESETS=${VAL_PRESETS:-$PRESETS}   # the validation worlds (epoch R@1, best checkpoint)
 TRAIN_SEEDS=${TRAIN_SEEDS:-101}
 TRAIN_SEQUENCES=${TRAIN_SEQUENCES:-2}
 TRAIN_SUBMAPS=${TRAIN_SUBMAPS:-100}
@@ -75,8 +76,8 @@ train_args() {
   local args=()
   for preset in $PRESETS; do
     for seed in $TRAIN_SEEDS; do args+=(--dataset "$DATA/train/${preset}_s$seed"); done
-    args+=(--val-dataset "$DATA/val/${preset}_s$VAL_SEED")
   done
+  for preset in $VAL_PRESETS; do args+=(--val-dataset "$DATA/val/${preset}_s$VAL_SEED"); done
   echo "${args[@]}"
 }
 
@@ -123,7 +124,7 @@ finished_worlds() {  # --dataset of every campaign world whose simulation has fi
 }
 
 val_args() {
-  for preset in $PRESETS; do echo --val-dataset "$DATA/val/${preset}_s$VAL_SEED"; done
+  for preset in $VAL_PRESETS; do echo --val-dataset "$DATA/val/${preset}_s$VAL_SEED"; done
 }
 
 # Levers, each a short stage-1 run on the shipped run's data (TRAIN_SEEDS) with the same
@@ -133,7 +134,7 @@ LEVER_COMMON=(--stage2-steps 0 --lr-stage1 1e-4 --positive-iou 0.5 --voxel-size 
   --train-set positive_search_radius=5.0 --negative-distance 25
   --mining-refresh-steps 50 --train-set mining_max_samples=400
   --checkpoint-every 25 --steps-per-epoch 25 --val-time-window-s "$TIME_WINDOW_S"
-  --num-workers 1 --threads 2 --seed 0)
+  --num-workers 1 --threads "${LEVER_THREADS:-2}" --seed 0)
 AUGMENT=(--shift-m 3 --occlusion-probability 0.5 --density-dropout 0.1 --density-noise 0.1
   --slice-jitter 0.3)
 declare -A LEVERS=(
@@ -145,16 +146,14 @@ declare -A LEVERS=(
 )
 LEVER_ORDER=${LEVER_ORDER:-"triplet multi_similarity infonce multi_similarity_aug multi_similarity_aug_conv"}
 
-levers() {
-  local runs=()
+levers() {  # LEVER_ORDER picks some (two invocations may run side by side)
   for lever in $LEVER_ORDER; do
     # shellcheck disable=SC2046,SC2086
     $FL train $(train_args) --cache-dir "$CACHE" --out "$RUNS/lever_$lever" --preset cpu \
       --stage1-steps "$LEVER_STEPS" "${LEVER_COMMON[@]}" ${LEVERS[$lever]} --resume --no-progress
-    runs+=("$RUNS/lever_$lever")
   done
   mkdir -p results
-  $PY -m forestlpr_ros.training.curves "${runs[@]}" > results/levers.md
+  $PY -m forestlpr_ros.training.curves "$RUNS"/lever_* > results/levers.md
   cat results/levers.md
 }
 
