@@ -42,6 +42,7 @@ bev:
   num_slices: 5
 model:
   variant: paper
+  stem: patch
   image_size: 120
   patch_size: 10
   embed_dim: 192

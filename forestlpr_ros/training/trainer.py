@@ -3,8 +3,9 @@
 Stage 1 trains the extraction block on the single BEV of the whole 1-6 m band (the ``single``
 variant: ``P`` instead of ``P^w``); stage 2 builds the configured multi-BEV model, copies the
 stage-1 weights into it (everything but the interaction's ``W_a``) and trains it end to end.
-Both use the cosine triplet loss with hard negatives from refreshed descriptors and random
-z-rotations.
+Both use the loss of ``training.loss`` (the paper's cosine triplet loss, or a loss over every
+pair of P places x K views) with hard negatives from refreshed descriptors, random
+z-rotations and the configured BEV-space augmentations.
 
 Files in ``out_dir``:
 
@@ -16,7 +17,8 @@ Files in ``out_dir``:
 - ``best.pt``: the final stage's checkpoint with the best validation score (mean of intra
   R@1 and inter R@1 on the validation sequences); ``last.pt``: the final weights.
 - ``train_config.json``: training and pipeline configuration, data summary;
-  ``metrics.json``: per-epoch history and the best validation metrics.
+  ``metrics.json``: per-epoch history (loss, validation, ``wall_s`` since the run began,
+  summed over resumed invocations: the learning curve) and the best validation metrics.
 
 Under ``torchrun`` (``WORLD_SIZE`` > 1) every rank takes its share of each step's triplets
 and DistributedDataParallel averages the gradients (NCCL on GPUs, gloo on CPUs); rank 0
@@ -48,12 +50,14 @@ from forestlpr_ros.io.atomic import atomic_write_bytes, atomic_write_text
 from forestlpr_ros.training.config import TrainingConfig
 from forestlpr_ros.training.data import (
     CachedSequence,
+    StepBatches,
+    StepPlan,
     TrainingSet,
-    TripletBatches,
+    decode_bev,
     single_variant_config,
     stage_channels,
 )
-from forestlpr_ros.training.loss import triplet_loss
+from forestlpr_ros.training.loss import info_nce_loss, multi_similarity_loss, triplet_loss
 from forestlpr_ros.training.mining import (
     autocast,
     bf16_available,
@@ -255,11 +259,14 @@ class Trainer:
 
     def _identity(self) -> str:
         """What a saved state must match to be resumed: the descriptor-relevant sections and
-        every training field except those that do not change the result."""
+        every training field except those that do not change the result so far. The step
+        counts are not part of it: a campaign lengthens a run by resuming it with more steps
+        (the learning-rate schedule of the remaining steps follows the new length)."""
         training = {
             k: v
             for k, v in dataclasses.asdict(self.training).items()
-            if k not in ('num_workers', 'threads', 'checkpoint_every')
+            if k
+            not in ('num_workers', 'threads', 'checkpoint_every', 'stage1_steps', 'stage2_steps')
         }
         payload = json.dumps(training, sort_keys=True).encode()
         return (
@@ -357,66 +364,14 @@ class Trainer:
     def validate(self, model: torch.nn.Module, stage: int) -> dict[str, Any]:
         """Intra R@1 per validation sequence and inter R@1 per environment; ``score`` is the
         mean of the two means (whichever exist)."""
-        from forestlpr_ros.evaluation import metrics
-
-        if not self.val_sequences:
-            return {'score': None}
-        channels = self.channels(stage)
-        descriptors = []
-        for sequence in self.val_sequences:
-            descriptors.append(
-                _describe_array(_unwrap(model), sequence.slices, channels, bf16=self.bf16)
-            )
-        intra, inter = {}, {}
-        for sequence, desc in zip(self.val_sequences, descriptors):
-            stamps_s = sequence.stamps_ns * 1e-9
-            top1, dist = metrics.intra_top1_from_descriptors(
-                desc, stamps_s, self.training.val_time_window_s
-            )
-            result = metrics.evaluate_intra(
-                sequence.poses,
-                stamps_s,
-                top1,
-                dist,
-                time_window_s=self.training.val_time_window_s,
-                threshold_m=self.training.val_threshold_m,
-            )
-            if np.isfinite(result.r1):
-                intra[sequence.label] = {'r1': result.r1, 'f1': result.f1}
-        envs = sorted({s.env for s in self.val_sequences})
-        for env in envs:
-            members = [i for i, s in enumerate(self.val_sequences) if s.env == env]
-            pairs = []
-            for q in members:
-                for d in members:
-                    if q == d:
-                        continue
-                    ranked, _ = metrics.inter_rankings_from_descriptors(
-                        descriptors[q], descriptors[d]
-                    )
-                    pairs.append(
-                        metrics.evaluate_inter_pair(
-                            self.val_sequences[q].poses,
-                            self.val_sequences[d].poses,
-                            ranked,
-                            threshold_m=self.training.val_threshold_m,
-                        )
-                    )
-            averaged = metrics.average_pairs(pairs)
-            if averaged['r1'] is not None:
-                inter[env] = {'r1': averaged['r1'], 'mrr': averaged['mrr']}
-        parts = []
-        intra_r1 = float(np.mean([v['r1'] for v in intra.values()])) if intra else None
-        inter_r1 = float(np.mean([v['r1'] for v in inter.values()])) if inter else None
-        parts = [v for v in (intra_r1, inter_r1) if v is not None]
-        return {
-            'score': float(np.mean(parts)) if parts else None,
-            'intra_r1': intra_r1,
-            'intra_f1': float(np.mean([v['f1'] for v in intra.values()])) if intra else None,
-            'inter_r1': inter_r1,
-            'intra': intra,
-            'inter': inter,
-        }
+        return validation_metrics(
+            _unwrap(model),
+            self.val_sequences,
+            self.channels(stage),
+            time_window_s=self.training.val_time_window_s,
+            threshold_m=self.training.val_threshold_m,
+            bf16=self.bf16,
+        )
 
     # -- the loop --------------------------------------------------------------------------
 
@@ -454,11 +409,23 @@ class Trainer:
             self.best_metrics = json.loads(state['best_metrics'])
             if state['descriptors'] is not None:
                 descriptors = state['descriptors'].numpy()
+                if descriptors.shape[0] != len(self.data):
+                    # more worlds since the state was saved: mine afresh at the next refresh
+                    logger.info(
+                        'training set has %d samples, the saved mining descriptors %d: '
+                        'negatives are random until the next refresh',
+                        len(self.data),
+                        descriptors.shape[0],
+                    )
+                    descriptors = None
             logger.info('resuming at step %d of %d', step, cfg.total_steps)
         elif resume:
             logger.info('nothing to resume in %s; starting afresh', self.out_dir)
         self._write_reports()
         started = time.monotonic()
+        # wall seconds of the earlier invocations of a resumed run (the learning curve's x)
+        self._wall_before = max((e.get('wall_s', 0.0) for e in self.history), default=0.0)
+        self._started = started
         steps_this_run = 0
         model: torch.nn.Module | None = None
         optimizer: torch.optim.Optimizer | None = None
@@ -467,6 +434,11 @@ class Trainer:
             return self._summary(step, started)
         if state is not None:
             model_stage = int(state['stage'])
+            if model_stage > cfg.stage_of(step):
+                raise BadCheckpoint(
+                    f'training state {str(self.state_path)!r} is in stage 2 at step {step}, '
+                    f'but stage1_steps={cfg.stage1_steps} puts that step in stage 1'
+                )
             model = self.build_model(model_stage).to(self.dist.device)
             model.load_state_dict(state['model'])
             optimizer = self._optimizer(model)
@@ -511,8 +483,8 @@ class Trainer:
                     for s in range(step, window_end)
                 ]
                 loader = self._loader(plans, channels)
-                for images in loader:
-                    loss, stats = self._train_step(train_model, optimizer, images, step)
+                for images, labels in loader:
+                    loss, stats = self._train_step(train_model, optimizer, images, labels, step)
                     step += 1
                     steps_this_run += 1
                     bar.update()
@@ -557,16 +529,13 @@ class Trainer:
         device_ids = [self.dist.device.index] if self.dist.device.type == 'cuda' else None
         return DistributedDataParallel(model, device_ids=device_ids)
 
-    def _loader(self, plans: list[tuple[np.ndarray, np.ndarray]], channels: slice):
+    def _loader(self, plans: list[StepPlan], channels: slice):
         if self.dist.world_size > 1:
-            plans = [
-                (
-                    idx[self.dist.rank :: self.dist.world_size],
-                    ang[self.dist.rank :: self.dist.world_size],
-                )
-                for idx, ang in plans
-            ]
-        dataset = TripletBatches(self.data, plans, channels)
+            share = slice(self.dist.rank, None, self.dist.world_size)
+            plans = [plan.rows(share) for plan in plans]
+        dataset = StepBatches(
+            self.data, plans, channels, self.training, self.config.bev.resolution
+        )
         workers = self.training.num_workers if len(plans) > 1 else 0
         return torch.utils.data.DataLoader(
             dataset,
@@ -583,19 +552,18 @@ class Trainer:
         model: torch.nn.Module,
         optimizer: torch.optim.Optimizer,
         images: torch.Tensor,
+        labels: torch.Tensor,
         step: int,
     ) -> tuple[float, dict[str, float]]:
         model.train()
         lr = self.learning_rate(step)
         for group in optimizer.param_groups:
             group['lr'] = lr
-        width = 2 + self.training.negatives
         images = images.to(self.dist.device, non_blocking=True)
         with autocast(self.dist.device, self.bf16):
             descriptors = model(images)
         descriptors = torch.nn.functional.normalize(descriptors.float(), dim=-1)
-        descriptors = descriptors.reshape(-1, width, descriptors.shape[-1])
-        loss, stats = triplet_loss(descriptors, self.training.margin)
+        loss, stats = self._loss(descriptors, labels.to(self.dist.device))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.training.grad_clip > 0:
@@ -603,6 +571,20 @@ class Trainer:
         optimizer.step()
         stats['lr'] = lr
         return float(loss.detach()), stats
+
+    def _loss(
+        self, descriptors: torch.Tensor, labels: torch.Tensor
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """The configured loss of one step's descriptors (M, D)."""
+        cfg = self.training
+        if cfg.loss == 'multi_similarity':
+            return multi_similarity_loss(
+                descriptors, labels, alpha=cfg.ms_alpha, beta=cfg.ms_beta, base=cfg.ms_base
+            )
+        if cfg.loss == 'infonce':
+            return info_nce_loss(descriptors, labels, temperature=cfg.temperature)
+        width = 2 + cfg.negatives
+        return triplet_loss(descriptors.reshape(-1, width, descriptors.shape[-1]), cfg.margin)
 
     def _record(self, step: int, stage: int, loss: float, stats: dict[str, float]) -> None:
         if not self.history or self.history[-1].get('closed', True):
@@ -615,6 +597,7 @@ class Trainer:
         entry['active_sum'] += stats['active']
         entry['step'] = step
         entry['lr'] = stats['lr']
+        entry['wall_s'] = round(self._wall_before + time.monotonic() - self._started, 1)
 
     def _end_epoch(self, model: torch.nn.Module, stage: int, step: int) -> None:
         entry = self.history[-1] if self.history else {'steps': 0}
@@ -684,15 +667,15 @@ def _describe_array(
     batch_size: int = 16,
     bf16: bool = False,
 ) -> np.ndarray:
-    """Cached images (N, S + 1, G, G) float16 (a memory map) -> (N, D) float32 descriptors of
-    ``channels``, eval mode, a batch at a time."""
+    """Cached images (N, S + 1, G, G) uint8 or float16 (a memory map) -> (N, D) float32
+    descriptors of ``channels``, eval mode, a batch at a time."""
     device = next(model.parameters()).device
     was_training = model.training
     model.eval()
     try:
         out = []
         for i in range(0, images.shape[0], batch_size):
-            batch = np.asarray(images[i : i + batch_size, channels], np.float32)
+            batch = decode_bev(images[i : i + batch_size, channels])
             with autocast(device, bf16):
                 descriptors = model(torch.from_numpy(batch).to(device))
             descriptors = torch.nn.functional.normalize(descriptors.float(), dim=-1)
@@ -702,4 +685,70 @@ def _describe_array(
     return np.concatenate(out, axis=0)
 
 
-__all__ = ['Distributed', 'Trainer', 'describe_samples', 'transfer_weights']
+def validation_metrics(
+    model: torch.nn.Module,
+    sequences: list[CachedSequence],
+    channels: slice,
+    *,
+    time_window_s: float,
+    threshold_m: float,
+    bf16: bool = False,
+) -> dict[str, Any]:
+    """The Wild-Places protocol on cached sequences: intra R@1 and max F1 per sequence,
+    inter R@1 and MRR per environment (every ordered pair of its sequences, top 25);
+    ``score`` is the mean of the intra and inter mean R@1 (whichever exist)."""
+    from forestlpr_ros.evaluation import metrics
+
+    if not sequences:
+        return {'score': None}
+    descriptors = [_describe_array(model, s.slices, channels, bf16=bf16) for s in sequences]
+    intra, inter = {}, {}
+    for sequence, desc in zip(sequences, descriptors):
+        stamps_s = sequence.stamps_ns * 1e-9
+        top1, dist = metrics.intra_top1_from_descriptors(desc, stamps_s, time_window_s)
+        result = metrics.evaluate_intra(
+            sequence.poses,
+            stamps_s,
+            top1,
+            dist,
+            time_window_s=time_window_s,
+            threshold_m=threshold_m,
+        )
+        if np.isfinite(result.r1):
+            intra[sequence.label] = {'r1': result.r1, 'f1': result.f1}
+    for env in sorted({s.env for s in sequences}):
+        members = [i for i, s in enumerate(sequences) if s.env == env]
+        pairs = []
+        for q in members:
+            for d in members:
+                if q == d:
+                    continue
+                ranked, _ = metrics.inter_rankings_from_descriptors(descriptors[q], descriptors[d])
+                pairs.append(
+                    metrics.evaluate_inter_pair(
+                        sequences[q].poses, sequences[d].poses, ranked, threshold_m=threshold_m
+                    )
+                )
+        averaged = metrics.average_pairs(pairs)
+        if averaged['r1'] is not None:
+            inter[env] = {'r1': averaged['r1'], 'mrr': averaged['mrr']}
+    intra_r1 = float(np.mean([v['r1'] for v in intra.values()])) if intra else None
+    inter_r1 = float(np.mean([v['r1'] for v in inter.values()])) if inter else None
+    parts = [v for v in (intra_r1, inter_r1) if v is not None]
+    return {
+        'score': float(np.mean(parts)) if parts else None,
+        'intra_r1': intra_r1,
+        'intra_f1': float(np.mean([v['f1'] for v in intra.values()])) if intra else None,
+        'inter_r1': inter_r1,
+        'intra': intra,
+        'inter': inter,
+    }
+
+
+__all__ = [
+    'Distributed',
+    'Trainer',
+    'describe_samples',
+    'transfer_weights',
+    'validation_metrics',
+]
