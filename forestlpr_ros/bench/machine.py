@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import platform
 
 
@@ -16,8 +15,3 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
-
-
-def load_average() -> float | None:
-    """The 1-minute load average (other work sharing the cores), where the OS reports it."""
-    return round(os.getloadavg()[0], 2) if hasattr(os, 'getloadavg') else None

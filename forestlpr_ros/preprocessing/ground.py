@@ -1,4 +1,9 @@
-"""Ground segmentation with the Cloth Simulation Filter (CSF, Zhang et al. 2016).
+"""Ground segmentation with a cloth: the grid cloth (default) or the CSF library (reference).
+
+``method='grid'`` (the default) settles the cloth on CSF's grid with whole-array operations
+(:mod:`.cloth`) and classifies every point by CSF's rule at its node; what follows describes
+the library, ``method='library'``, which stays the reference the grid cloth is measured
+against (``forestlpr bench preprocess``, test/test_ground_grid.py).
 
 The paper uses CSF's standard settings except ``cloth_resolution = 0.3`` (official code:
 bSloopSmooth=True, rigidness=3, time_step=0.65, class_threshold=0.5, 500 iterations; the
@@ -23,15 +28,16 @@ only ~20-30 ms. Fewer points therefore buy little, fewer iterations change the r
 iterations: a handful of the 300k points classified differently), and a coarser cloth is
 not the paper's. What this module does:
 
-- ``candidates='lowest'`` (default): CSF runs on the *lowest* point of each cloth cell (the
-  cells of step 2, so every node gets exactly one candidate, ~4% of the points) plus the
-  four points that fix the bounding box, so the grid is exactly the one CSF builds for the
-  whole cloud. The only difference to CSF on all points is step 2: a node takes the height
-  of its cell's lowest point instead of its nearest point, i.e. a point more likely to be
-  ground (a trunk or shrub return next to the node no longer lifts the cloth). Step 4 is
-  then done here, vectorised, for every point, with CSF's own formula against the exported
-  cloth (identical to CSF's classification; tested). A test bounds the cloth height
-  difference to CSF on all points under the true ground (median < 4 cm: the litter).
+- ``candidates='lowest'`` (the library's default here): CSF runs on the *lowest* point of
+  each cloth cell (the cells of step 2, so every node gets exactly one candidate, ~4% of the
+  points) plus the four points that fix the bounding box, so the grid is exactly the one CSF
+  builds for the whole cloud. The only difference to CSF on all points is step 2: a node
+  takes the height of its cell's lowest point instead of its nearest point, i.e. a point
+  more likely to be ground (a trunk or shrub return next to the node no longer lifts the
+  cloth). Step 4 is then done here, vectorised, for every point, with CSF's own formula
+  against the exported cloth (identical to CSF's classification; tested). A test bounds the
+  cloth height difference to CSF on all points under the true ground (median < 4 cm: the
+  litter).
 - ``threads=1`` (default): the PyPI wheel runs its constraint loop with OpenMP, which races
   (two runs on the same cloud differ by up to ~0.6 m at a node) and spin-waits: on a loaded
   2-core machine a 2-thread CSF call was measured at 0.1-2.6 s. One thread is deterministic

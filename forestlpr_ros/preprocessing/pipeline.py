@@ -8,7 +8,8 @@ Stages, each timed in :attr:`PreprocessResult.timings_ms` (milliseconds, wall cl
 ``crop``      keep x^2 + y^2 <= crop_radius^2 (the sensor is at the origin).
 ``denoise``   outlier removal (:mod:`.denoise`).
 ``ground_candidates``, ``csf``, ``classify``
-              CSF ground segmentation (:mod:`.ground`); fewer than ``min_ground_points``
+              cloth ground segmentation (:mod:`.ground`: the grid cloth, or the CSF
+              library); fewer than ``min_ground_points``
               ground points raise :class:`BadPointCloud`.
 ``height``    h = z - ground elevation for the non-ground points (:mod:`.height`); points
               without ground within R_max are dropped.
@@ -132,7 +133,7 @@ class Preprocessor:
         counts['ground'] = len(ground)
         if len(ground) < config.min_ground_points:
             raise BadPointCloud(
-                f'no ground found: CSF classified {len(ground)} of {len(xyz)} points as '
+                f'no ground found: the cloth classified {len(ground)} of {len(xyz)} points as '
                 f'ground, need min_ground_points={config.min_ground_points!r}'
             )
 
