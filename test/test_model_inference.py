@@ -64,14 +64,28 @@ def test_bf16_path_keeps_the_descriptor():
 def test_auto_measures_every_path_and_keeps_the_fastest_accurate_one():
     auto = extractor('auto')
     # Every path was built and checked; only the accurate ones were timed.
-    assert set(auto.path_cosines) == {'fp32', 'int8', 'int8_mlp'} | (
-        {'bf16'} if native_bf16() else set()
-    )
+    eager = {'fp32', 'int8', 'int8_mlp'} | ({'bf16'} if native_bf16() else set())
+    # A frozen twin is built only for an eager path that passed the accuracy check.
+    passed = {path for path in eager if auto.path_cosines[path] >= 0.999}
+    frozen = {f'{path}_frozen' for path in passed & {'fp32', 'bf16', 'int8'}}
+    assert set(auto.path_cosines) == eager | frozen
     accurate = {path for path, cosine in auto.path_cosines.items() if cosine >= 0.999}
     assert set(auto.paths_ms) == accurate and 'fp32' in accurate
     assert auto.precision == min(auto.paths_ms, key=auto.paths_ms.get)
     assert auto.paths_ms[auto.precision] <= auto.paths_ms['fp32']
     assert auto.probe_cosine == auto.path_cosines[auto.precision]
+
+
+@pytest.mark.parametrize('path', ['fp32_frozen', 'int8_frozen'])
+def test_frozen_paths_match_their_eager_twin_and_take_any_batch(path):
+    eager = extractor(path.removesuffix('_frozen'))
+    frozen = extractor(path)
+    assert frozen.precision == path and frozen.model.shape == (1, 5, 120, 120)
+    stack = np.stack([synthetic_slices(5, 120, seed=s) for s in range(3)])
+    one_by_one = np.stack([frozen.describe(slices) for slices in stack])  # the traced graph
+    batched = frozen.describe_batch(stack)  # another shape: the eager twin
+    np.testing.assert_allclose(batched, eager.describe_batch(stack), atol=1e-5)
+    assert np.min(np.sum(one_by_one * batched, axis=1)) >= 0.9999
 
 
 @pytest.mark.parametrize('path', ['int8', 'int8_mlp'])

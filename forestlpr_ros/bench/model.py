@@ -50,15 +50,21 @@ def _build(preset: str, checkpoint: str | None):
     return build_model(config.model, config.bev.num_slices, seed=0), config
 
 
-def _median_ms(fn, slices, runs: int, warmup: int) -> tuple[float, float]:
-    for _ in range(warmup):
-        fn(slices)
-    times = []
+def _interleaved_ms(
+    functions: dict[str, Any], slices, runs: int, warmup: int
+) -> dict[str, tuple[float, float]]:
+    """(median, min) ms of each function, the runs alternating between them so that a change
+    of the machine's speed during the measurement (other jobs, a shared host) hits all."""
+    for fn in functions.values():
+        for _ in range(warmup):
+            fn(slices)
+    times: dict[str, list[float]] = {name: [] for name in functions}
     for _ in range(runs):
-        start = time.perf_counter()
-        fn(slices)
-        times.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(times), min(times)
+        for name, fn in functions.items():
+            start = time.perf_counter()
+            fn(slices)
+            times[name].append((time.perf_counter() - start) * 1e3)
+    return {name: (statistics.median(t), min(t)) for name, t in times.items()}
 
 
 def _memory_mb() -> tuple[float, float]:
@@ -126,21 +132,20 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     model, config = _build(args.preset, args.checkpoint)
     extractor = DescriptorExtractor(model, config, precision=args.precision, threads=args.threads)
     slices = synthetic_slices(config.bev.num_slices, config.bev.grid_cells)
-    fast_ms, fast_min = _median_ms(extractor.describe, slices, runs, warmup)
-
     batch = torch.from_numpy(slices[None])
 
     def eager(_slices):
         with torch.inference_mode():
             return model(batch)
 
-    eager_ms, _ = _median_ms(eager, slices, runs, warmup)
+    timed = _interleaved_ms({'fast': extractor.describe, 'eager': eager}, slices, runs, warmup)
+    (fast_ms, fast_min), (eager_ms, _) = timed['fast'], timed['eager']
     probes = np.stack(
         [synthetic_slices(config.bev.num_slices, config.bev.grid_cells, s) for s in range(3)]
     )
     with torch.inference_mode():
         reference = model(torch.from_numpy(probes)).numpy()
-    fast = extractor.describe_batch(probes)
+    fast = np.stack([extractor.describe(probe) for probe in probes])  # the node's batch of 1
     cosine = float(np.min(np.sum(fast * reference, axis=1)))
     result: dict[str, Any] = {
         'preset': args.preset,

@@ -10,7 +10,10 @@ path of the CPU it runs on, chosen at construction by measurement:
 ``int8``      dynamic int8 quantisation (per-channel weights) of the transformer blocks'
               MLP and qkv Linear layers, activations quantised per call; the attention
               output projection and the head stay fp32 (quantising those costs cosine);
-``int8_mlp``  the same for the MLP layers only (more accurate, less fast).
+``int8_mlp``  the same for the MLP layers only (more accurate, less fast);
+``<path>_frozen``  fp32, bf16 or int8 traced and frozen by TorchScript for the node's
+              input shape (batch 1; other shapes run the eager twin): the weights folded
+              into the graph and no Python dispatch per module (:class:`FrozenForShape`).
 
 ``precision='auto'`` builds every candidate, keeps those whose descriptors of probe inputs
 have cosine >= ``MIN_COSINE`` to fp32, times them interleaved (``PATH_RUNS`` runs after a
@@ -18,12 +21,14 @@ warm-up) and keeps the fastest; fp32 is always a candidate, so the path is never
 than fp32 on the machine at hand. ``.paths_ms`` holds what was measured, ``.precision`` the
 choice. A fixed precision skips the measurement.
 
-Measured on the 2-core development machine (Xeon with AMX; cpu preset, batch 1, one
-thread, machine shared, medians of interleaved runs): fp32 96 ms, int8 70 ms (cosine
-0.9990), int8_mlp 76 ms (0.9992), bf16 ~40 ms (0.99997); quantising every Linear layer:
-69 ms but cosine 0.990, refused. Tried earlier and not kept: ``jit.trace`` + freeze (8 %
-faster, fixes the input shape, TorchScript deprecated), ``torch.compile`` (34 s compile for
-no gain), ONNX Runtime (a 280 MB dependency; its int8 31 ms at cosine 0.9997).
+Measured on the 2-core development machine (``Intel(R) Xeon(R) Processor`` with AMX; cpu
+preset, batch 1, 2 threads, other jobs stopped, ``forestlpr bench model --json``): with
+native bf16, bf16_frozen 27 ms against fp32 eager 61 ms; with oneDNN limited to AVX512-VNNI
+(``ONEDNN_MAX_CPU_ISA=AVX512_CORE_VNNI``, a CPU without bf16), int8_frozen 42-50 ms
+against fp32 eager 66-82 ms (1.6x; cosine 0.9999 on the probes), eager int8 44-62 ms.
+Quantising the attention projection too costs cosine (0.9987, refused). Tried and not kept:
+``torch.compile`` (34 s compile for no gain), ONNX Runtime (a large extra dependency), the
+oneDNN quantised engine (no faster than fbgemm without AMX).
 
 Threads: one per core is fastest on an idle machine, but OpenMP's barriers make it fragile
 when another process keeps the cores busy; pass ``threads=1`` where that is the norm.
@@ -53,8 +58,13 @@ LOGGER = logging.getLogger(__name__)
 MIN_COSINE = 0.999
 #: Timed runs per candidate path when ``precision='auto'`` (after one warm-up run each).
 PATH_RUNS = 3
-Precision = Literal['auto', 'fp32', 'bf16', 'int8', 'int8_mlp']
-PATHS = ('fp32', 'bf16', 'int8', 'int8_mlp')
+Precision = Literal[
+    'auto', 'fp32', 'bf16', 'int8', 'int8_mlp', 'fp32_frozen', 'bf16_frozen', 'int8_frozen'
+]
+#: The eager paths; each has a ``<path>_frozen`` twin (:class:`FrozenForShape`).
+EAGER_PATHS = ('fp32', 'bf16', 'int8', 'int8_mlp')
+FROZEN = '_frozen'
+PATHS = (*EAGER_PATHS, *(f'{path}{FROZEN}' for path in ('fp32', 'bf16', 'int8')))
 
 
 def available_cores() -> int:
@@ -131,7 +141,11 @@ class DescriptorExtractor:
             self.precision, self.model = self._fastest_path(model)
         else:
             self.precision = precision
-            self.model = model if precision == 'fp32' else build_path(model, precision)
+            self.model = (
+                model
+                if precision == 'fp32'
+                else build_path(model, precision, grid=config.bev.grid_cells)
+            )
         self.probe_cosine = self.path_cosines.get(self.precision, 1.0)
         self.dtype = next(self.model.parameters()).dtype
         release_free_memory()
@@ -149,13 +163,18 @@ class DescriptorExtractor:
             reference = model(probes)
         candidates: dict[str, torch.nn.Module] = {'fp32': model}
         for path in PATHS[1:]:
-            if path == 'bf16' and not native_bf16():
+            eager = path.removesuffix(FROZEN)
+            if eager == 'bf16' and not native_bf16():
                 continue
-            built = build_path(model, path)
-            with torch.inference_mode():
-                cosine = float(
-                    F.cosine_similarity(run_path(built, path, probes), reference, dim=-1).min()
-                )
+            if path.endswith(FROZEN):
+                if eager not in candidates:  # the same numerics: refused already
+                    continue
+                built = FrozenForShape(candidates[eager], _example_input(probes, eager))
+            else:
+                built = build_path(model, path)
+            with torch.inference_mode():  # one probe per call: the path the node runs
+                outputs = torch.cat([run_path(built, path, probe[None]) for probe in probes])
+            cosine = float(F.cosine_similarity(outputs, reference, dim=-1).min())
             self.path_cosines[path] = round(cosine, 6)
             if cosine >= MIN_COSINE:
                 candidates[path] = built
@@ -212,8 +231,54 @@ class DescriptorExtractor:
         return self.describe_batch(array[None])[0]
 
 
-def build_path(model: ForestLPR, path: str) -> torch.nn.Module:
-    """A copy of ``model`` for ``path`` (see the module docstring); ``model`` is untouched."""
+class FrozenForShape(torch.nn.Module):
+    """``eager`` traced and frozen with TorchScript for the one input shape of ``example``
+    (batch 1: the node's); any other shape runs ``eager``.
+
+    Freezing folds the weights into the graph and drops the Python dispatch of ~300 small
+    modules per call; it pays most on the int8 path (measured on the 2-core Xeon with
+    oneDNN limited to AVX512-VNNI, i.e. no bf16: int8 55 -> 38 ms, fp32 62 -> 56 ms).
+    """
+
+    def __init__(self, eager: torch.nn.Module, example: torch.Tensor) -> None:
+        import warnings
+
+        super().__init__()
+        self.eager = eager
+        self.shape = tuple(example.shape)
+        with warnings.catch_warnings(), torch.inference_mode():
+            warnings.simplefilter('ignore')  # TorchScript's tracer and deprecation notices
+            self.frozen = torch.jit.freeze(torch.jit.trace(eager, example, check_trace=False))
+            for _ in range(FREEZE_WARMUP_RUNS):  # the profiling executor optimises the graph
+                self.frozen(example)
+
+    def forward(self, slices: torch.Tensor) -> torch.Tensor:
+        if tuple(slices.shape) == self.shape:
+            return self.frozen(slices)
+        return self.eager(slices)
+
+
+#: Calls a frozen graph needs before the profiling executor has specialised it.
+FREEZE_WARMUP_RUNS = 3
+
+
+def _example_input(probes: torch.Tensor, path: str) -> torch.Tensor:
+    """One probe, in the dtype ``path``'s model takes."""
+    single = probes[:1]
+    return single.to(torch.bfloat16) if path == 'bf16' else single
+
+
+def build_path(model: ForestLPR, path: str, grid: int | None = None) -> torch.nn.Module:
+    """A copy of ``model`` for ``path`` (see the module docstring); ``model`` is untouched.
+
+    ``grid``: the BEV size G the frozen paths are traced for (default: the model's input).
+    """
+    if path.endswith(FROZEN):
+        eager_path = path.removesuffix(FROZEN)
+        size = grid or model.config.image_size
+        example = torch.zeros((1, model.num_slices, size, size))
+        eager = build_path(model, eager_path)
+        return FrozenForShape(eager, _example_input(example, eager_path))
     if path == 'bf16':
         return copy.deepcopy(model).to(torch.bfloat16).eval()
     if path in ('int8', 'int8_mlp'):
@@ -237,7 +302,7 @@ def build_path(model: ForestLPR, path: str) -> torch.nn.Module:
 
 def run_path(model: torch.nn.Module, path: str, slices: torch.Tensor) -> torch.Tensor:
     """Unit descriptors (B, D) float32 of ``slices`` (B, S, G, G) float32 on ``path``."""
-    if path == 'bf16':
+    if path.startswith('bf16'):
         return F.normalize(model(slices.to(torch.bfloat16)).float(), dim=-1)
     if path == 'fp32':
         return model(slices)

@@ -246,7 +246,11 @@ class LprNode(Node):
     """The loop-closure node; see the module docstring. ``shutdown()`` before destroy_node()
     stops the worker and saves the database."""
 
-    def __init__(self, node_name: str = 'lpr_node', **kwargs: Any) -> None:
+    def __init__(
+        self, node_name: str = 'lpr_node', *, detector_thread: bool = True, **kwargs: Any
+    ) -> None:
+        """``detector_thread=False``: no worker thread is started; the caller runs
+        :meth:`run_detector` in the thread that built the node (see :func:`main`)."""
         super().__init__(node_name, **kwargs)
         self._lock = threading.Lock()  # guards the detector (worker, services, timers)
         self._counter_lock = threading.Lock()
@@ -309,8 +313,13 @@ class LprNode(Node):
         self._autosave_timer = None
         self._set_autosave(node_config.autosave_period_s, self._timers_group)
 
-        self._worker = threading.Thread(target=self._work, name='lpr_detector', daemon=True)
-        self._worker.start()
+        self._worker: threading.Thread | None = None
+        self._detector_running = threading.Event()
+        if detector_thread:
+            self._worker = threading.Thread(
+                target=self.run_detector, name='lpr_detector', daemon=True
+            )
+            self._worker.start()
 
         # Subscriptions last: once they exist the node is ready.
         inputs = MutuallyExclusiveCallbackGroup()
@@ -514,16 +523,28 @@ class LprNode(Node):
 
     # -- the worker --------------------------------------------------------------------------
 
-    def _work(self) -> None:
-        while not self._stopping.is_set():
-            item = self._queue.get(timeout=0.2)
-            if item is None:
-                continue
+    def run_detector(self, until: threading.Event | None = None) -> None:
+        """Process queued submaps until :meth:`shutdown` (or ``until`` is set).
+
+        Run it in the thread that built the node: the model's inference path was measured
+        there, and torch runs 1.5-2x slower in another thread of the same process (measured:
+        bf16 37 ms per submap in the building thread, 65-78 ms in a fresh one).
+        """
+        self._detector_running.set()
+        try:
+            while not self._stopping.is_set() and not (until is not None and until.is_set()):
+                self._work_one()
+        finally:
+            self._detector_running.clear()
+
+    def _work_one(self) -> None:
+        item = self._queue.get(timeout=0.2)
+        if item is not None:
             try:
                 self._process(item)
             except ForestLPRError as err:
                 self._reject(item.stamp_ns, str(err))
-            except Exception as err:  # the worker must outlive any one submap
+            except Exception as err:  # the detector must outlive any one submap
                 self._count('errors')
                 self.get_logger().error(
                     f'detector failed on submap at {item.stamp_ns / NS_PER_S:.3f} s: '
@@ -660,7 +681,7 @@ class LprNode(Node):
 
     def publish_diagnostics(self) -> None:
         values = self.diagnostics_values()
-        if not self._worker.is_alive() and not self._stopping.is_set():
+        if not self._detector_running.is_set() and not self._stopping.is_set():
             level, text = 'error', 'detector worker stopped'
         elif values['errors'] or values['dropped'] or values['bad_messages']:
             level = 'warn'
@@ -747,7 +768,8 @@ class LprNode(Node):
         """Stop the worker (after the submap in hand) and save the database if it changed."""
         self._stopping.set()
         self._queue.close()
-        self._worker.join(timeout_s)
+        if self._worker is not None:
+            self._worker.join(timeout_s)
         if save and self._unsaved and self._database_path is not None:
             try:
                 summary = self.save_database()
@@ -784,10 +806,13 @@ def _holds_database(path: Path) -> bool:
 def main(args: list[str] | None = None) -> None:
     """Console script ``lpr_node``: init, spin a MultiThreadedExecutor, shut down cleanly.
 
-    SIGINT and SIGTERM end the spin through our own handlers rather than rclpy's, so the
-    context is still valid while the node stops its worker, saves the database and logs it
-    (to /rosout too); then the node is destroyed and rclpy shut down. Anything wrong with
-    the arguments or parameters ends it with one line and exit status 1.
+    The executor spins in a background thread and the detector runs in the main thread,
+    the one that built the model and measured its inference path (see
+    :meth:`LprNode.run_detector`). SIGINT and SIGTERM end both through our own handlers
+    rather than rclpy's, so the context is still valid while the node finishes the submap in
+    hand, saves the database and logs it (to /rosout too); then the node is destroyed and
+    rclpy shut down. Anything wrong with the arguments or parameters ends it with one line
+    and exit status 1.
     """
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
@@ -806,14 +831,19 @@ def main(args: list[str] | None = None) -> None:
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        node = LprNode()
+        node = LprNode(detector_thread=False)
         executor = MultiThreadedExecutor(num_threads=4)
         executor.add_node(node)
-        while rclpy.ok() and not stop.is_set():
-            executor.spin_once(timeout_sec=0.1)
-        if stop.is_set():
+        spinner = threading.Thread(
+            target=_spin, args=(executor, stop), name='lpr_executor', daemon=True
+        )
+        spinner.start()
+        node.run_detector(until=stop)
+        if rclpy.ok():
             node.get_logger().info('shutdown requested')
-    except (KeyboardInterrupt, ExternalShutdownException):
+        stop.set()
+        spinner.join(5.0)
+    except KeyboardInterrupt:
         pass
     except (ForestLPRError, ParameterException) as err:
         failed = True
@@ -828,6 +858,17 @@ def main(args: list[str] | None = None) -> None:
             signal.signal(sig, handler)
     if failed:
         raise SystemExit(1)
+
+
+def _spin(executor: MultiThreadedExecutor, stop: threading.Event) -> None:
+    """Spin until ``stop``; an external shutdown of the context sets ``stop`` too."""
+    try:
+        while rclpy.ok() and not stop.is_set():
+            executor.spin_once(timeout_sec=0.1)
+    except ExternalShutdownException:
+        pass
+    finally:
+        stop.set()
 
 
 if __name__ == '__main__':
