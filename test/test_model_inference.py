@@ -188,3 +188,15 @@ def test_bench_memory_probe_runs_in_a_fresh_process():
     )
     memory = json.loads(completed.stdout.strip().splitlines()[-1])
     assert 100 < memory['rss_mb'] <= memory['rss_peak_mb'] < 2000
+
+
+def test_bench_model_offers_every_path():
+    import argparse
+
+    from forestlpr_ros.bench import model as bench_model
+    from forestlpr_ros.model.inference import PATHS
+
+    parser = argparse.ArgumentParser()
+    bench_model.add_arguments(parser)
+    offered = next(a for a in parser._actions if a.dest == 'precision').choices
+    assert set(offered) == {'auto', *PATHS}

@@ -30,7 +30,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--threads', type=int, help='torch threads (default: all cores)')
     parser.add_argument(
         '--precision',
-        choices=['auto', 'fp32', 'bf16', 'int8', 'int8_mlp'],
+        choices=[
+            'auto',
+            'fp32',
+            'bf16',
+            'int8',
+            'int8_mlp',
+            'fp32_frozen',
+            'bf16_frozen',
+            'int8_frozen',
+        ],  # fmt: skip
         default='auto',
         help="inference path; 'auto' measures them all and keeps the fastest accurate one",
     )
