@@ -64,7 +64,9 @@ def test_bf16_path_keeps_the_descriptor():
 def test_auto_measures_every_path_and_keeps_the_fastest_accurate_one():
     auto = extractor('auto')
     # Every path was built and checked; only the accurate ones were timed.
-    eager = {'fp32', 'int8', 'int8_mlp'} | ({'bf16'} if native_bf16() else set())
+    eager = {'fp32', 'int8'} | ({'bf16'} if native_bf16() else set())
+    if auto.path_cosines['int8'] < 0.999:  # the more accurate int8 only where int8 fails
+        eager.add('int8_mlp')
     # A frozen twin is built only for an eager path that passed the accuracy check.
     passed = {path for path in eager if auto.path_cosines[path] >= 0.999}
     frozen = {f'{path}_frozen' for path in passed & {'fp32', 'bf16', 'int8'}}

@@ -10,7 +10,8 @@ path of the CPU it runs on, chosen at construction by measurement:
 ``int8``      dynamic int8 quantisation (per-channel weights) of the transformer blocks'
               MLP and qkv Linear layers, activations quantised per call; the attention
               output projection and the head stay fp32 (quantising those costs cosine);
-``int8_mlp``  the same for the MLP layers only (more accurate, less fast);
+``int8_mlp``  the same for the MLP layers only (more accurate, less fast; tried only
+              where ``int8`` falls below ``MIN_COSINE``);
 ``<path>_frozen``  fp32, bf16 or int8 traced and frozen by TorchScript for the node's
               input shape (batch 1; other shapes run the eager twin): the weights folded
               into the graph and no Python dispatch per module (:class:`FrozenForShape`).
@@ -165,6 +166,8 @@ class DescriptorExtractor:
         for path in PATHS[1:]:
             eager = path.removesuffix(FROZEN)
             if eager == 'bf16' and not native_bf16():
+                continue
+            if path == 'int8_mlp' and 'int8' in candidates:  # fewer int8 layers: slower
                 continue
             if path.endswith(FROZEN):
                 if eager not in candidates:  # the same numerics: refused already
