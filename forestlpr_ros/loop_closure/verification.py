@@ -9,13 +9,16 @@ here in the match's frame, this sure". Three steps, coarse to fine:
    refined at the BEV resolution with finer angles and a sub-cell peak fit. The BEV slices
    are summed into one band image first: trunks are vertical, so the slices agree on where
    they are, and one channel costs a fifth of five.
-2. 3D registration: open3d point-to-plane ICP of the voxel-downsampled query points onto the
-   match's, started from step 1 (two passes, the second with half the correspondence
-   distance). Band points fix x, y and yaw; ground points (when given) fix z, roll and pitch.
-3. quality: fitness (fraction of the query's band points with a match point within
+2. 3D registration: point-to-point ICP of a sample of the match's voxel-downsampled points
+   onto the query's, started from step 1 (two passes, the second with half the
+   correspondence distance). Band points fix x, y and yaw; ground points (when given) fix z,
+   roll and pitch. The query's side (its rotated coarse images, its KD-tree) is built once
+   and serves every candidate of that query; a candidate costs its own images and ICP
+   iterations only, and no surface normals are estimated for the whole cloud.
+3. quality: fitness (fraction of the match's band points with a query point within
    ``fitness_distance``), inlier RMSE (band pairs within ``icp_max_distance``), the BEV
    correlation peak, and a 6x6 covariance ``sigma^2 (J^T J)^-1`` from the point-to-plane
-   Jacobians at the solution. Candidates below ``min_fitness`` or above ``max_rmse`` are
+   Jacobians at the solution (normals of the paired query points only). Candidates below ``min_fitness`` or above ``max_rmse`` are
    rejected; so are, before any registration, candidates whose best BEV correlation is below
    ``min_correlation``. Measured on simulated forests: right alignments pair ~0.7-0.9 of the
    band points within 0.3 m at an RMSE ~0.2 m with correlations >= 0.6 (revisits months
@@ -41,7 +44,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-import open3d as o3d
 import scipy.fft
 from scipy.spatial import cKDTree
 
@@ -55,6 +57,8 @@ GEOMETRY_COLUMNS = ('x', 'y', 'z', 'h')
 _BAND_MIN_H = 0.5
 #: Relative change of ICP fitness and RMSE below which a pass stops.
 ICP_TOLERANCE = 1e-4
+#: Band points of a match the fitness and RMSE are measured on (at most).
+FITNESS_SAMPLE = 5000
 
 
 @dataclass
@@ -115,6 +119,8 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     keys -= keys.min(axis=0)
     span = keys.max(axis=0) + 1
     flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    if int(np.prod(span)) < 2**31:
+        flat = flat.astype(np.int32)  # a submap's box: sorting half the bytes is faster
     _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
     sums = np.zeros((len(counts), points.shape[1]))
     for column in range(points.shape[1]):
@@ -173,25 +179,40 @@ def rotated_band_images(
     return images.reshape(count, n, n)
 
 
+def _spectra(rotated: np.ndarray, length: int) -> tuple[np.ndarray, np.ndarray]:
+    """(conjugated rfft2 spectra (A, L, L//2+1), norms (A,)) of rotated images (A,n,n)."""
+    spectra = np.conj(scipy.fft.rfft2(rotated, s=(length, length)))
+    return spectra, np.linalg.norm(rotated.reshape(len(rotated), -1), axis=1)
+
+
+def _correlation_length(n: int, max_shift: int) -> int:
+    """FFT size so that no shift |s_i| <= max_shift of n-cell images wraps around."""
+    return scipy.fft.next_fast_len(n + max_shift + 1, real=True)
+
+
 def _correlate(
-    rotated: np.ndarray, target: np.ndarray, max_shift: int
+    rotated: np.ndarray | tuple[np.ndarray, np.ndarray],
+    target: np.ndarray,
+    max_shift: int,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Best shift of each rotated query image onto ``target`` by FFT cross-correlation.
 
-    rotated (A,n,n), target (n,n). Returns (scores (A,) normalised correlation in [0,1],
-    shifts (A,2) float64 in cells, with a parabolic sub-cell fit).
+    rotated (A,n,n), or its :func:`_spectra` at :func:`_correlation_length` (a query's,
+    computed once for all its candidates); target (n,n). Returns (scores (A,) normalised
+    correlation in [0,1], shifts (A,2) float64 in cells, with a parabolic sub-cell fit).
     score = max_s sum_c target(c + s) q(c) / (|q| |target|), over |s_i| <= max_shift; the
     FFT is zero-padded past n + max_shift so no shift in range wraps around.
     """
-    count, n, _ = rotated.shape
-    length = scipy.fft.next_fast_len(n + max_shift + 1, real=True)
+    n = target.shape[0]
+    length = _correlation_length(n, max_shift)
+    spectrum_q, q_norms = rotated if isinstance(rotated, tuple) else _spectra(rotated, length)
+    count = len(spectrum_q)
     spectrum_t = scipy.fft.rfft2(target, s=(length, length))
-    spectrum_q = scipy.fft.rfft2(rotated, s=(length, length))
-    corr = scipy.fft.irfft2(spectrum_t[None] * np.conj(spectrum_q), s=(length, length))
+    corr = scipy.fft.irfft2(spectrum_t[None] * spectrum_q, s=(length, length))
     shifts = np.arange(-max_shift, max_shift + 1)
     window = corr[:, shifts % length][:, :, shifts % length]  # (A, W, W), by shift value
     width = len(shifts)
-    norms = np.linalg.norm(rotated.reshape(count, -1), axis=1) * np.linalg.norm(target)
+    norms = q_norms * np.linalg.norm(target)
     best = window.reshape(count, -1).argmax(axis=1)
     bi, bj = np.divmod(best, width)
     rows = np.arange(count)
@@ -305,47 +326,62 @@ class GeometricVerifier:
             points = points[np.sort(rng.choice(len(points), self.config.max_points, False))]
         return SubmapGeometry(np.ascontiguousarray(points))
 
-    def _cells(self, geometry: SubmapGeometry) -> tuple[np.ndarray, np.ndarray]:
-        if 'cells' not in geometry._cache:
-            geometry._cache['cells'] = band_cells(geometry.band, self.bev.resolution / 2)
-        return geometry._cache['cells']
+    def _cells(self, geometry: SubmapGeometry, image_cell: float) -> tuple[np.ndarray, np.ndarray]:
+        """The band cells to rasterise images of ``image_cell`` metres from: merged at half
+        that size (finer cells would only cost rotations; cached per size)."""
+        key = ('cells', image_cell)
+        if key not in geometry._cache:
+            geometry._cache[key] = band_cells(geometry.band, image_cell / 2)
+        return geometry._cache[key]
 
     def _image(self, geometry: SubmapGeometry, cell: float) -> np.ndarray:
         """(n,n) unrotated band image of ``geometry`` at ``cell`` metres (cached)."""
         key = ('image', cell)
         if key not in geometry._cache:
-            xy, weights = self._cells(geometry)
+            xy, weights = self._cells(geometry, cell)
             geometry._cache[key] = rotated_band_images(xy, weights, [0.0], self.bev.size, cell)[0]
         return geometry._cache[key]
 
-    def _cloud(self, geometry: SubmapGeometry, with_normals: bool) -> o3d.geometry.PointCloud:
-        key = ('cloud', with_normals)
-        if key not in geometry._cache:
-            cloud = o3d.geometry.PointCloud(
-                o3d.utility.Vector3dVector(geometry.points[:, :3].astype(np.float64))
-            )
-            if with_normals:
-                cloud.estimate_normals(
-                    o3d.geometry.KDTreeSearchParamHybrid(self.config.normal_radius, 12)
-                )
-            geometry._cache[key] = cloud
-        return geometry._cache[key]
-
-    def _icp_source(self, geometry: SubmapGeometry) -> o3d.geometry.PointCloud:
-        """At most ``icp_source_points`` of the query's points (a fixed-seed sample)."""
+    def _icp_source(self, geometry: SubmapGeometry) -> np.ndarray:
+        """(S,3) float64: at most ``icp_source_points`` of the geometry's points (a
+        fixed-seed sample), what registration moves onto the query."""
         if 'source' not in geometry._cache:
             xyz = geometry.points[:, :3].astype(np.float64)
             if len(xyz) > self.config.icp_source_points:
                 rng = np.random.default_rng(0)
                 xyz = xyz[rng.choice(len(xyz), self.config.icp_source_points, replace=False)]
-            geometry._cache['source'] = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+            geometry._cache['source'] = xyz
         return geometry._cache['source']
 
+    def _fitness_sample(self, geometry: SubmapGeometry) -> np.ndarray:
+        """(F,3) float64: at most ``FITNESS_SAMPLE`` of the geometry's band points (a
+        fixed-seed sample): a share of a few thousand points is as sure as of all of them."""
+        if 'fitness_sample' not in geometry._cache:
+            band = geometry.points[geometry.points[:, 3] > _BAND_MIN_H, :3].astype(np.float64)
+            if len(band) > FITNESS_SAMPLE:
+                rng = np.random.default_rng(1)
+                band = band[np.sort(rng.choice(len(band), FITNESS_SAMPLE, replace=False))]
+            geometry._cache['fitness_sample'] = band
+        return geometry._cache['fitness_sample']
+
     def _tree(self, geometry: SubmapGeometry) -> cKDTree:
-        """A KD-tree over the geometry's points for the vectorised quality check (cached)."""
+        """A KD-tree over the geometry's points (cached): a query's is built once and
+        serves the registration and the quality check of all its candidates."""
         if 'tree' not in geometry._cache:
             geometry._cache['tree'] = cKDTree(geometry.points[:, :3].astype(np.float64))
         return geometry._cache['tree']
+
+    def _coarse_spectra(
+        self, query: SubmapGeometry, angles: np.ndarray, max_shift: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The query's rotated coarse band images as :func:`_spectra` (cached: every
+        candidate of one query is searched against the same rotations)."""
+        key = ('coarse_spectra', len(angles), max_shift)
+        if key not in query._cache:
+            cell = self.config.coarse_cell
+            rotated = rotated_band_images(*self._cells(query, cell), angles, self.bev.size, cell)
+            query._cache[key] = _spectra(rotated, _correlation_length(rotated.shape[1], max_shift))
+        return query._cache[key]
 
     # -- stage 1: yaw and translation from BEV ------------------------------------------
 
@@ -356,17 +392,18 @@ class GeometricVerifier:
         config = self.config
         coarse = config.coarse_cell
         steps = config.yaw_steps
-        angles = tuple(2 * np.pi * k / steps for k in range(steps))
+        angles = 2 * np.pi * np.arange(steps) / steps
         size = self.bev.size
-        rotated = rotated_band_images(*self._cells(query), np.asarray(angles), size, coarse)
         max_shift = int(np.ceil(config.max_translation / coarse))
-        scores, _ = _correlate(rotated, self._image(match, coarse), max_shift)
+        scores, _ = _correlate(
+            self._coarse_spectra(query, angles, max_shift), self._image(match, coarse), max_shift
+        )
         # Refine the best few coarse peaks at the BEV resolution with finer angles.
         fine = self.bev.resolution
         step = 2 * np.pi / steps
         top = np.argsort(-scores)[: config.refine_candidates]
-        local = (np.asarray(angles)[top, None] + step * np.linspace(-0.5, 0.5, 5)).ravel()
-        rotated = rotated_band_images(*self._cells(query), local, size, fine)
+        local = (angles[top, None] + step * np.linspace(-0.5, 0.5, 5)).ravel()
+        rotated = rotated_band_images(*self._cells(query, fine), local, size, fine)
         fine_shift = int(np.ceil(config.max_translation / fine))
         f_scores, f_shifts = _correlate(rotated, self._image(match, fine), fine_shift)
         b = int(np.argmax(f_scores))
@@ -391,7 +428,7 @@ class GeometricVerifier:
         config = self.config
         cell = config.rerank_cell
         angles = 2 * np.pi * np.arange(config.rerank_yaw_steps) / config.rerank_yaw_steps
-        rotated = rotated_band_images(*self._cells(query), angles, self.bev.size, cell)
+        rotated = rotated_band_images(*self._cells(query, cell), angles, self.bev.size, cell)
         max_shift = int(np.ceil(config.rerank_max_shift / cell))
         return _best_correlations(rotated, np.stack(images), max_shift)
 
@@ -423,28 +460,7 @@ class GeometricVerifier:
         initial[:3, :3] = _yaw_matrix(yaw)
         initial[:2, 3] = translation
         initial[2, 3] = self._z_offset(query, match, initial)
-        source = self._icp_source(query)
-        target = self._cloud(match, True)
-        estimation = o3d.pipelines.registration.TransformationEstimationPointToPlane()
-        transform = initial
-        for distance in (config.icp_max_distance, config.icp_max_distance / 2):
-            result = o3d.pipelines.registration.registration_icp(
-                source,
-                target,
-                distance,
-                transform,
-                estimation,
-                o3d.pipelines.registration.ICPConvergenceCriteria(
-                    relative_fitness=ICP_TOLERANCE,
-                    relative_rmse=ICP_TOLERANCE,
-                    max_iteration=config.icp_iterations,
-                ),
-            )
-            transform = np.asarray(result.transformation).copy()
-            if result.fitness < config.min_fitness:
-                # Not even min_fitness of the points within the wide distance: a wrong
-                # place; the tighter pass and the band-only fitness can only be lower.
-                break
+        transform = self._register(query, match, initial)
         timings['icp_ms'] = (time.perf_counter() - tick) * 1e3
 
         tick = time.perf_counter()
@@ -486,37 +502,76 @@ class GeometricVerifier:
             return 0.0
         return float(np.median(m_ground[nearest[close], 2] - moved[close, 2]))
 
+    def _register(
+        self, query: SubmapGeometry, match: SubmapGeometry, initial: np.ndarray
+    ) -> np.ndarray:
+        """T_match_query refined from ``initial`` by point-to-point ICP of a sample of the
+        match's points onto the query's KD-tree (built once per query, so a query's later
+        candidates cost only their iterations), in two passes: ``icp_max_distance`` and
+        half of it. Stops early once too few pairs are left (a wrong place)."""
+        config = self.config
+        tree, target = self._tree(query), query.points[:, :3].astype(np.float64)
+        source = self._icp_source(match)
+        query_T_match = np.linalg.inv(initial)
+        for distance in (config.icp_max_distance, config.icp_max_distance / 2):
+            previous = np.inf
+            for _ in range(config.icp_iterations):
+                moved = source @ query_T_match[:3, :3].T + query_T_match[:3, 3]
+                gap, nearest = tree.query(moved, k=1, distance_upper_bound=distance)
+                paired = np.isfinite(gap)
+                if paired.sum() < 6:
+                    return np.linalg.inv(query_T_match)
+                query_T_match = _rigid_fit(moved[paired], target[nearest[paired]]) @ query_T_match
+                error = float(np.sqrt(np.mean(gap[paired] ** 2)))
+                if abs(previous - error) <= ICP_TOLERANCE * max(error, 1e-9):
+                    break
+                previous = error
+            if paired.mean() < config.min_fitness:
+                # Not even min_fitness of the points within the wide distance: a wrong
+                # place; the tighter pass and the band-only fitness can only be lower.
+                break
+        return np.linalg.inv(query_T_match)
+
     def _quality(
         self, query: SubmapGeometry, match: SubmapGeometry, transform: np.ndarray
     ) -> tuple[float, float, np.ndarray]:
-        """Fitness, inlier RMSE (m) and covariance (6,6) at ``transform``.
+        """Fitness, inlier RMSE (m) and covariance (6,6) at ``transform`` (T_match_query).
 
-        Each moved query point is paired with its nearest match point. fitness: the fraction
-        of query *band* points paired within ``fitness_distance``; rmse: the RMS distance of
-        the band pairs within ``icp_max_distance``. Ground points are left out of both: any
-        two overlapping terrains line up, right place or not. Covariance = sigma^2
-        (J^T J)^-1 over all pairs within ``icp_max_distance`` / 2 (ground included, it is
-        what fixes z, roll and pitch) for the point-to-plane residuals n . (T p - q), with
+        Each match point, moved into the query frame, is paired with its nearest query
+        point (the query's cached tree). fitness: the fraction of the match's *band* points
+        paired within ``fitness_distance``; rmse: the RMS distance of the band pairs within
+        ``icp_max_distance``. Ground points are left out of both: any two overlapping
+        terrains line up, right place or not. Covariance = sigma^2 (J^T J)^-1 over the
+        registration sample's pairs within ``icp_max_distance`` / 2 (ground included, it is
+        what fixes z, roll and pitch) for the point-to-plane residuals n . (T p - q) in the
+        match frame (p a query point, q its match point, n the query surface normal there,
+        from its ``normal_radius`` neighbourhood, rotated into the match frame), with
         Jacobian rows J = [n^T, ((T p) x n)^T] (order x, y, z, roll, pitch, yaw) and
         sigma^2 their mean square; a small ridge keeps directions the scene does not
         constrain large rather than infinite.
         """
         config = self.config
-        moved = query.points[:, :3].astype(np.float64) @ transform[:3, :3].T + transform[:3, 3]
-        gap, nearest = self._tree(match).query(
-            moved, k=1, distance_upper_bound=config.icp_max_distance
-        )
-        band = query.points[:, 3] > _BAND_MIN_H
-        band_gap = gap[band]
-        fitness = float(np.mean(band_gap <= config.fitness_distance)) if band.any() else 0.0
-        close = band_gap[np.isfinite(band_gap)]
+        tree = self._tree(query)
+        query_T_match = np.linalg.inv(transform)
+        band = self._fitness_sample(match)
+        moved = band @ query_T_match[:3, :3].T + query_T_match[:3, 3]
+        gap, _ = tree.query(moved, k=1, distance_upper_bound=config.icp_max_distance)
+        fitness = float(np.mean(gap <= config.fitness_distance)) if len(band) else 0.0
+        close = gap[np.isfinite(gap)]
         rmse = float(np.sqrt(np.mean(close**2))) if len(close) else float('inf')
-        inliers = gap <= config.icp_max_distance / 2
+
+        source = self._icp_source(match)
+        moved = source @ query_T_match[:3, :3].T + query_T_match[:3, 3]
+        gap, nearest = tree.query(moved, k=1, distance_upper_bound=config.icp_max_distance / 2)
+        inliers = np.isfinite(gap)
         if inliers.sum() < 6:
             return fitness, rmse, np.eye(6) * 1e6
-        p = moved[inliers]
-        q = match.points[nearest[inliers], :3].astype(np.float64)
-        normals = np.asarray(self._cloud(match, True).normals)[nearest[inliers]]
+        query_xyz = query.points[:, :3].astype(np.float64)
+        normals = _surface_normals(query_xyz, tree, nearest[inliers], config.normal_radius)
+        rotation, shift = transform[:3, :3], transform[:3, 3]
+        p = query_xyz[nearest[inliers]] @ rotation.T + shift
+        q = source[inliers]
+        normals = normals @ rotation.T
         jacobian = np.concatenate([normals, np.cross(p, normals)], axis=1)
         information = jacobian.T @ jacobian
         ridge = 1e-6 * max(np.trace(information), 1e-9)
@@ -524,6 +579,40 @@ class GeometricVerifier:
         sigma2 = max(float(np.mean(residual**2)), 1e-6)
         covariance = sigma2 * np.linalg.inv(information + ridge * np.eye(6))
         return fitness, rmse, 0.5 * (covariance + covariance.T)
+
+
+def _rigid_fit(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(4,4) rigid transform minimising sum |R s + t - q|^2 over paired rows (Kabsch)."""
+    source_mean, target_mean = source.mean(axis=0), target.mean(axis=0)
+    cross = (source - source_mean).T @ (target - target_mean)
+    u, _, vt = np.linalg.svd(cross)
+    flip = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
+    rotation = vt.T @ flip @ u.T
+    out = np.eye(4)
+    out[:3, :3] = rotation
+    out[:3, 3] = target_mean - rotation @ source_mean
+    return out
+
+
+def _surface_normals(
+    points: np.ndarray, tree: cKDTree, indices: np.ndarray, radius: float, neighbours: int = 12
+) -> np.ndarray:
+    """(M,3) unit normals at ``points[indices]``: the least-variance direction of each
+    one's ``neighbours`` nearest points within ``radius`` (fewer when fewer are that near)."""
+    unique, inverse = np.unique(indices, return_inverse=True)
+    k = min(neighbours, len(points))
+    distance, nearest = tree.query(points[unique], k=k, distance_upper_bound=radius)
+    valid = np.isfinite(distance.reshape(len(unique), k))
+    nearest = np.where(valid, nearest.reshape(len(unique), k), unique[:, None])
+    neighbourhood = points[nearest]  # (U, k, 3); missing neighbours repeat the point itself
+    weights = valid[..., None].astype(np.float64)
+    count = np.maximum(weights.sum(axis=1), 1.0)
+    mean = (neighbourhood * weights).sum(axis=1) / count
+    centred = (neighbourhood - mean[:, None]) * weights
+    scatter = np.einsum('nki,nkj->nij', centred, centred)
+    _, vectors = np.linalg.eigh(scatter)
+    normals = vectors[:, :, 0]
+    return normals[inverse]
 
 
 def _rejected(reason: str, timings: dict[str, float]) -> VerificationResult:
