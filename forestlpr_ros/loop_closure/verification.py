@@ -19,8 +19,8 @@ here in the match's frame, this sure". Three steps, coarse to fine:
    ``fitness_distance``), inlier RMSE (band pairs within ``icp_max_distance``), the BEV
    correlation peak, and a 6x6 covariance ``sigma^2 (J^T J)^-1`` from the point-to-plane
    Jacobians at the solution (normals of the paired query points only). Candidates below
-   ``min_fitness`` or above ``max_rmse`` are rejected; so are, before any registration, candidates whose best BEV correlation is below
-   ``min_correlation``. Measured on simulated forests: right alignments pair ~0.7-0.9 of the
+   ``min_fitness`` or above ``max_rmse`` are rejected; so are, before any registration,
+   candidates whose best BEV correlation is below ``min_correlation``. Measured on simulated forests: right alignments pair ~0.7-0.9 of the
    band points within 0.3 m at an RMSE ~0.2 m with correlations >= 0.6 (revisits months
    apart); wrong ones, however ICP twists them, ~0.05-0.2 at ~0.55-0.63 m, correlation ~0.13
    (other worlds; dense synthetic blob scenes reach 0.5).
