@@ -20,10 +20,11 @@ here in the match's frame, this sure". Three steps, coarse to fine:
    correlation peak, and a 6x6 covariance ``sigma^2 (J^T J)^-1`` from the point-to-plane
    Jacobians at the solution (normals of the paired query points only). Candidates below
    ``min_fitness`` or above ``max_rmse`` are rejected; so are, before any registration,
-   candidates whose best BEV correlation is below ``min_correlation``. Measured on simulated forests: right alignments pair ~0.7-0.9 of the
-   band points within 0.3 m at an RMSE ~0.2 m with correlations >= 0.6 (revisits months
-   apart); wrong ones, however ICP twists them, ~0.05-0.2 at ~0.55-0.63 m, correlation ~0.13
-   (other worlds; dense synthetic blob scenes reach 0.5).
+   candidates whose best BEV correlation is below ``min_correlation``. Measured on
+   simulated forests: right alignments pair ~0.7-0.9 of the band points within 0.3 m at
+   an RMSE ~0.2 m with correlations >= 0.6 (revisits months apart); wrong ones, however
+   ICP twists them, ~0.05-0.2 at ~0.55-0.63 m, correlation ~0.13 (other worlds; dense
+   synthetic blob scenes reach 0.5).
 
 Frames: each submap's own frame (sensor at the origin, z up, metres). The result is
 ``T_match_query`` (4,4): p_match = T_match_query @ p_query. Covariance order is ROS's
