@@ -36,7 +36,7 @@ lpr_node:
       rerank_cell: 1.0
       rerank_yaw_steps: 36
       rerank_max_shift: 4.0
-      rerank_min_correlation: 0.25
+      rerank_min_correlation: 0.1
       yaw_steps: 72
       icp_max_distance: 1.0
       icp_iterations: 30
@@ -51,9 +51,11 @@ lpr_node:
       max_points: 20000
       icp_source_points: 2000
       min_points: 50
-      min_correlation: 0.25
+      min_correlation: 0.1
       fitness_distance: 0.3
       max_offset: 3.0
+      min_contrast: 0.015
+      highpass_m: 2.0
     node:
       submap_topic: submap
       odom_topic: ''

@@ -334,6 +334,15 @@ class VerificationConfig:
     descriptor's order. Re-ranked candidates whose correlation is below
     ``rerank_min_correlation`` are not verified at all (another place: it saves the
     registration's time).
+
+    ``highpass_m``: every band image correlated (re-ranking and verification) first loses
+    its Gaussian blur of this sigma (m): the density blob every submap has around its
+    sensor (a thicket seen by a tilted handheld scanner) otherwise lines up with any other
+    place's blob; trunks and bushes, smaller than that, stay. Correlations are of the
+    filtered images, so ``min_correlation`` and ``rerank_min_correlation`` are on that
+    scale (other places ~0.05-0.1). ``min_contrast``: an accepted pose must pair at least
+    this share of band points more than the best pose 10 degrees or 1 m off it does (a right
+    alignment is a peak of the fitness; dense clutter pairs points under any nearby pose).
     """
 
     enabled: bool = True
@@ -342,7 +351,7 @@ class VerificationConfig:
     rerank_cell: float = 1.0
     rerank_yaw_steps: int = 36
     rerank_max_shift: float = 4.0
-    rerank_min_correlation: float = 0.25
+    rerank_min_correlation: float = 0.1
     yaw_steps: int = 72
     icp_max_distance: float = 1.0
     icp_iterations: int = 30
@@ -357,9 +366,11 @@ class VerificationConfig:
     max_points: int = 20_000
     icp_source_points: int = 2000
     min_points: int = 50
-    min_correlation: float = 0.25
+    min_correlation: float = 0.1
     fitness_distance: float = 0.3
     max_offset: float = 3.0
+    min_contrast: float = 0.015
+    highpass_m: float = 2.0
 
     def __post_init__(self) -> None:
         _check(
@@ -383,6 +394,13 @@ class VerificationConfig:
             f'got {self.rerank_min_correlation!r}',
         )
         _check(self.yaw_steps >= 4, f'verification.yaw_steps must be >= 4, got {self.yaw_steps!r}')
+        _check(
+            self.highpass_m >= 0, f'verification.highpass_m must be >= 0, got {self.highpass_m!r}'
+        )
+        _check(
+            -1.0 <= self.min_contrast <= 1.0,
+            f'verification.min_contrast must be in [-1, 1], got {self.min_contrast!r}',
+        )
         _check(
             self.icp_max_distance > 0 and self.voxel_size > 0 and self.ground_voxel_size > 0,
             'verification.icp_max_distance, voxel_size and ground_voxel_size must be > 0',

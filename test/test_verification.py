@@ -193,3 +193,46 @@ def test_geometry_round_trips_through_its_array(world, verifier):
     np.testing.assert_array_equal(rebuilt.band, geometry.band)
     with pytest.raises(ValueError, match='shape'):
         SubmapGeometry.from_array(np.zeros((4, 3)))
+
+
+def thicket_submap(seed: int, bushes: int = 900) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(band points, band h, ground points) of a place inside a thicket: bushes at random
+    places, denser near the sensor (as a handheld scanner in a dense understorey sees
+    them), no trunk standing out; a flat ground."""
+    rng = np.random.default_rng(seed)
+    radius = 14.0 * np.sqrt(rng.random(bushes)) ** 1.5
+    angle = rng.uniform(-np.pi, np.pi, bushes)
+    centres = np.column_stack([radius * np.cos(angle), radius * np.sin(angle)])
+    per_bush = 60
+    offsets = rng.normal(0.0, 0.45, (bushes, per_bush, 2))
+    xy = (centres[:, None, :] + offsets).reshape(-1, 2)
+    h = rng.uniform(1.0, 4.0, len(xy))
+    ground_xy = rng.uniform(-25.0, 25.0, (20_000, 2))
+    ground = np.column_stack([ground_xy, np.full(len(ground_xy), -1.5)])
+    band = np.column_stack([xy, h - 1.5])
+    return band, h, ground
+
+
+def test_two_places_in_a_thicket_are_rejected_though_their_points_pair_up():
+    """Clutter dense enough that any nearby pose pairs points (the karawatha failure): the
+    band images, high-passed, no longer line up on the shared blob around the sensor, and
+    the fitness has no peak at the registered pose."""
+    default = GeometricVerifier(VerificationConfig())
+    match = default.prepare(*thicket_submap(1))
+    plain = GeometricVerifier(
+        VerificationConfig(highpass_m=0.0, min_contrast=-1.0, min_correlation=0.25)
+    )
+    for seed in (2, 3, 4):
+        query_points = thicket_submap(seed)
+        fooled = plain.verify(plain.prepare(*query_points), plain.prepare(*thicket_submap(1)))
+        assert fooled.accepted and fooled.fitness > 0.5  # the gates before the contrast
+        result = default.verify(default.prepare(*query_points), match)
+        assert not result.accepted
+        assert result.reason in ('low_correlation', 'low_contrast')
+
+
+def test_a_revisit_has_a_fitness_peak_at_its_pose(world):
+    default = GeometricVerifier(VerificationConfig())
+    match = default.prepare(*world.submap((0.0, 0.0), 0.0, seed=1)[:3])
+    result = default.verify(default.prepare(*world.submap((2.5, -1.5), 0.7, seed=2)[:3]), match)
+    assert result.accepted and result.contrast > 2 * default.config.min_contrast

@@ -8,7 +8,9 @@ here in the match's frame, this sure". Three steps, coarse to fine:
    match image by FFT (every shift at once); the best (yaw, shift) at a coarse cell size is
    refined at the BEV resolution with finer angles and a sub-cell peak fit. The BEV slices
    are summed into one band image first: trunks are vertical, so the slices agree on where
-   they are, and one channel costs a fifth of five.
+   they are, and one channel costs a fifth of five. Every image correlated is high-passed
+   first (``highpass_m``, in the FFT): the density blob around the sensor that all
+   submaps share would otherwise line any place up with any other.
 2. 3D registration: point-to-point ICP of a sample of the match's voxel-downsampled points
    onto the query's, started from step 1 (two passes, the second with half the
    correspondence distance). Band points fix x, y and yaw; ground points (when given) fix z,
@@ -19,7 +21,9 @@ here in the match's frame, this sure". Three steps, coarse to fine:
    ``fitness_distance``), inlier RMSE (band pairs within ``icp_max_distance``), the BEV
    correlation peak, and a 6x6 covariance ``sigma^2 (J^T J)^-1`` from the point-to-plane
    Jacobians at the solution (normals of the paired query points only). Candidates below
-   ``min_fitness`` or above ``max_rmse`` are rejected; so are, before any registration,
+   ``min_fitness`` or above ``max_rmse`` are rejected, and so are poses that are no peak
+   of the fitness (``min_contrast``, :meth:`GeometricVerifier.fitness_contrast`: in a
+   thicket any pose pairs points); so are, before any registration,
    candidates whose best BEV correlation is below ``min_correlation``. Measured on
    simulated forests: right alignments pair ~0.7-0.9 of the band points within 0.3 m at
    an RMSE ~0.2 m with correlations >= 0.6 (revisits months apart); wrong ones, however
@@ -39,6 +43,7 @@ for y, with r the cell size and L the image width; the sensor sits at the image 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import time
 from collections.abc import Sequence
@@ -60,6 +65,9 @@ _BAND_MIN_H = 0.5
 ICP_TOLERANCE = 1e-4
 #: Band points of a match the fitness and RMSE are measured on (at most).
 FITNESS_SAMPLE = 5000
+#: How far off the solution :meth:`GeometricVerifier.fitness_contrast` looks.
+CONTRAST_YAW_DEG = 10.0
+CONTRAST_SHIFT_M = 1.0
 
 
 @dataclass
@@ -106,6 +114,7 @@ class VerificationResult:
     yaw_rad: float
     correlation: float
     timings_ms: dict[str, float]
+    contrast: float = float('nan')
 
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -180,10 +189,31 @@ def rotated_band_images(
     return images.reshape(count, n, n)
 
 
-def _spectra(rotated: np.ndarray, length: int) -> tuple[np.ndarray, np.ndarray]:
-    """(conjugated rfft2 spectra (A, L, L//2+1), norms (A,)) of rotated images (A,n,n)."""
-    spectra = np.conj(scipy.fft.rfft2(rotated, s=(length, length)))
-    return spectra, np.linalg.norm(rotated.reshape(len(rotated), -1), axis=1)
+@functools.lru_cache(maxsize=32)
+def _highpass(length: int, sigma_cells: float) -> np.ndarray:
+    """(L, L//2+1) float64 rfft2 filter 1 - G: the image minus its Gaussian blur of
+    ``sigma_cells`` (all ones for 0)."""
+    if sigma_cells <= 0:
+        return np.ones((length, length // 2 + 1))
+    rows = np.fft.fftfreq(length)[:, None]
+    cols = np.fft.rfftfreq(length)[None, :]
+    return 1.0 - np.exp(-2.0 * (np.pi * sigma_cells) ** 2 * (rows**2 + cols**2))
+
+
+def _spectra(
+    images: np.ndarray, length: int, sigma_cells: float = 0.0, *, conjugate: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
+    """(rfft2 spectra (A, L, L//2+1), norms (A,)) of images (A,n,n) zero-padded to L,
+    high-passed by :func:`_highpass` (conjugated: the query side of a correlation). Norms
+    are those of the filtered images (Parseval over the half spectrum)."""
+    spectra = scipy.fft.rfft2(images, s=(length, length)) * _highpass(length, sigma_cells)
+    weights = np.full(length // 2 + 1, 2.0)
+    weights[0] = 1.0
+    if length % 2 == 0:
+        weights[-1] = 1.0
+    power = (spectra.real**2 + spectra.imag**2) * weights
+    norms = np.sqrt(power.reshape(len(images), -1).sum(axis=1)) / length
+    return (np.conj(spectra) if conjugate else spectra), norms
 
 
 def _correlation_length(n: int, max_shift: int) -> int:
@@ -195,25 +225,29 @@ def _correlate(
     rotated: np.ndarray | tuple[np.ndarray, np.ndarray],
     target: np.ndarray,
     max_shift: int,
+    sigma_cells: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Best shift of each rotated query image onto ``target`` by FFT cross-correlation.
 
     rotated (A,n,n), or its :func:`_spectra` at :func:`_correlation_length` (a query's,
-    computed once for all its candidates); target (n,n). Returns (scores (A,) normalised
-    correlation in [0,1], shifts (A,2) float64 in cells, with a parabolic sub-cell fit).
+    computed once for all its candidates); target (n,n). Both are high-passed by
+    ``sigma_cells`` (see :func:`_highpass`). Returns (scores (A,) normalised correlation in
+    [-1,1], shifts (A,2) float64 in cells, with a parabolic sub-cell fit).
     score = max_s sum_c target(c + s) q(c) / (|q| |target|), over |s_i| <= max_shift; the
     FFT is zero-padded past n + max_shift so no shift in range wraps around.
     """
     n = target.shape[0]
     length = _correlation_length(n, max_shift)
-    spectrum_q, q_norms = rotated if isinstance(rotated, tuple) else _spectra(rotated, length)
+    if not isinstance(rotated, tuple):
+        rotated = _spectra(rotated, length, sigma_cells)
+    spectrum_q, q_norms = rotated
     count = len(spectrum_q)
-    spectrum_t = scipy.fft.rfft2(target, s=(length, length))
-    corr = scipy.fft.irfft2(spectrum_t[None] * spectrum_q, s=(length, length))
+    spectrum_t, t_norm = _spectra(target[None], length, sigma_cells, conjugate=False)
+    corr = scipy.fft.irfft2(spectrum_t * spectrum_q, s=(length, length))
     shifts = np.arange(-max_shift, max_shift + 1)
     window = corr[:, shifts % length][:, :, shifts % length]  # (A, W, W), by shift value
     width = len(shifts)
-    norms = q_norms * np.linalg.norm(target)
+    norms = q_norms * t_norm[0]
     best = window.reshape(count, -1).argmax(axis=1)
     bi, bj = np.divmod(best, width)
     rows = np.arange(count)
@@ -233,17 +267,17 @@ def _correlate(
     return scores, np.stack([shifts[bi], shifts[bj]], axis=1) + offsets
 
 
-def _best_correlations(rotated: np.ndarray, targets: np.ndarray, max_shift: int) -> np.ndarray:
+def _best_correlations(
+    rotated: np.ndarray, targets: np.ndarray, max_shift: int, sigma_cells: float = 0.0
+) -> np.ndarray:
     """max over angles and shifts |s_i| <= max_shift of the normalised correlation of the
-    rotated query images (A,n,n) with each target (K,n,n): (K,) in [0, 1]. The query spectra
-    are computed once for all targets."""
+    rotated query images (A,n,n) with each target (K,n,n), all high-passed by
+    ``sigma_cells``: (K,) in [-1, 1]. The query spectra are computed once for all targets."""
     count, n, _ = rotated.shape
-    length = scipy.fft.next_fast_len(n + max_shift + 1, real=True)
-    spectrum_q = np.conj(scipy.fft.rfft2(rotated, s=(length, length)))
-    spectrum_t = scipy.fft.rfft2(targets, s=(length, length))
+    length = _correlation_length(n, max_shift)
+    spectrum_q, q_norms = _spectra(rotated, length, sigma_cells)
+    spectrum_t, t_norms = _spectra(targets, length, sigma_cells, conjugate=False)
     shifts = np.arange(-max_shift, max_shift + 1) % length
-    q_norms = np.linalg.norm(rotated.reshape(count, -1), axis=1)
-    t_norms = np.linalg.norm(targets.reshape(len(targets), -1), axis=1)
     scores = np.zeros(len(targets))
     for k in range(len(targets)):
         corr = scipy.fft.irfft2(spectrum_t[k][None] * spectrum_q, s=(length, length))
@@ -377,11 +411,12 @@ class GeometricVerifier:
     ) -> tuple[np.ndarray, np.ndarray]:
         """The query's rotated coarse band images as :func:`_spectra` (cached: every
         candidate of one query is searched against the same rotations)."""
-        key = ('coarse_spectra', len(angles), max_shift)
+        cell = self.config.coarse_cell
+        key = ('coarse_spectra', len(angles), max_shift, self.config.highpass_m)
         if key not in query._cache:
-            cell = self.config.coarse_cell
             rotated = rotated_band_images(*self._cells(query, cell), angles, self.bev.size, cell)
-            query._cache[key] = _spectra(rotated, _correlation_length(rotated.shape[1], max_shift))
+            length = _correlation_length(rotated.shape[1], max_shift)
+            query._cache[key] = _spectra(rotated, length, self.config.highpass_m / cell)
         return query._cache[key]
 
     # -- stage 1: yaw and translation from BEV ------------------------------------------
@@ -397,7 +432,10 @@ class GeometricVerifier:
         size = self.bev.size
         max_shift = int(np.ceil(config.max_translation / coarse))
         scores, _ = _correlate(
-            self._coarse_spectra(query, angles, max_shift), self._image(match, coarse), max_shift
+            self._coarse_spectra(query, angles, max_shift),
+            self._image(match, coarse),
+            max_shift,
+            config.highpass_m / coarse,
         )
         # Refine the best few coarse peaks at the BEV resolution with finer angles.
         fine = self.bev.resolution
@@ -406,7 +444,9 @@ class GeometricVerifier:
         local = (angles[top, None] + step * np.linspace(-0.5, 0.5, 5)).ravel()
         rotated = rotated_band_images(*self._cells(query, fine), local, size, fine)
         fine_shift = int(np.ceil(config.max_translation / fine))
-        f_scores, f_shifts = _correlate(rotated, self._image(match, fine), fine_shift)
+        f_scores, f_shifts = _correlate(
+            rotated, self._image(match, fine), fine_shift, config.highpass_m / fine
+        )
         b = int(np.argmax(f_scores))
         score, yaw, translation = float(f_scores[b]), float(local[b]), f_shifts[b] * fine
         yaw = float(np.arctan2(np.sin(yaw), np.cos(yaw)))
@@ -431,7 +471,7 @@ class GeometricVerifier:
         angles = 2 * np.pi * np.arange(config.rerank_yaw_steps) / config.rerank_yaw_steps
         rotated = rotated_band_images(*self._cells(query, cell), angles, self.bev.size, cell)
         max_shift = int(np.ceil(config.rerank_max_shift / cell))
-        return _best_correlations(rotated, np.stack(images), max_shift)
+        return _best_correlations(rotated, np.stack(images), max_shift, config.highpass_m / cell)
 
     # -- stage 2 and 3 ------------------------------------------------------------------
 
@@ -467,7 +507,6 @@ class GeometricVerifier:
         tick = time.perf_counter()
         fitness, rmse, covariance = self._quality(query, match, transform)
         timings['quality_ms'] = (time.perf_counter() - tick) * 1e3
-        timings['total_ms'] = (time.perf_counter() - start) * 1e3
         final_yaw = float(np.arctan2(transform[1, 0], transform[0, 0]))
         reason = 'ok'
         if fitness < config.min_fitness:
@@ -476,6 +515,12 @@ class GeometricVerifier:
             reason = 'high_rmse'
         elif float(np.hypot(transform[0, 3], transform[1, 3])) > config.max_offset:
             reason = 'too_far'
+        contrast = float('nan')
+        if reason == 'ok':
+            contrast = self.fitness_contrast(query, match, transform)
+            if contrast < config.min_contrast:
+                reason = 'low_contrast'
+        timings['total_ms'] = (time.perf_counter() - start) * 1e3
         return VerificationResult(
             accepted=reason == 'ok',
             reason=reason,
@@ -486,6 +531,7 @@ class GeometricVerifier:
             yaw_rad=final_yaw,
             correlation=float(correlation),
             timings_ms=timings,
+            contrast=contrast,
         )
 
     def _z_offset(
@@ -533,6 +579,40 @@ class GeometricVerifier:
                 break
         return np.linalg.inv(query_T_match)
 
+    def _band_fitness(
+        self, query: SubmapGeometry, match: SubmapGeometry, transform: np.ndarray
+    ) -> tuple[float, float]:
+        """(fitness, rmse) of the match's band sample moved into the query frame by
+        inv(``transform``) against the query's tree (see :meth:`_quality`)."""
+        config = self.config
+        query_T_match = np.linalg.inv(transform)
+        band = self._fitness_sample(match)
+        moved = band @ query_T_match[:3, :3].T + query_T_match[:3, 3]
+        gap, _ = self._tree(query).query(moved, k=1, distance_upper_bound=config.icp_max_distance)
+        fitness = float(np.mean(gap <= config.fitness_distance)) if len(band) else 0.0
+        close = gap[np.isfinite(gap)]
+        rmse = float(np.sqrt(np.mean(close**2))) if len(close) else float('inf')
+        return fitness, rmse
+
+    def fitness_contrast(
+        self, query: SubmapGeometry, match: SubmapGeometry, transform: np.ndarray
+    ) -> float:
+        """Fitness at ``transform`` minus the best fitness a little off it (the query turned
+        by +-``CONTRAST_YAW_DEG`` about its sensor, or shifted by +-``CONTRAST_SHIFT_M`` in
+        x or y): a right alignment of trunks is a sharp peak, while clutter dense enough to
+        pair points under any nearby pose (a thicket around the sensor) is a plateau."""
+        fitness, _ = self._band_fitness(query, match, transform)
+        nearby = []
+        for sign in (-1.0, 1.0):
+            turn = np.eye(4)
+            turn[:3, :3] = _yaw_matrix(sign * np.radians(CONTRAST_YAW_DEG))
+            nearby.append(transform @ turn)
+            for axis in (0, 1):
+                shift = np.eye(4)
+                shift[axis, 3] = sign * CONTRAST_SHIFT_M
+                nearby.append(shift @ transform)
+        return fitness - max(self._band_fitness(query, match, t)[0] for t in nearby)
+
     def _quality(
         self, query: SubmapGeometry, match: SubmapGeometry, transform: np.ndarray
     ) -> tuple[float, float, np.ndarray]:
@@ -554,13 +634,7 @@ class GeometricVerifier:
         config = self.config
         tree = self._tree(query)
         query_T_match = np.linalg.inv(transform)
-        band = self._fitness_sample(match)
-        moved = band @ query_T_match[:3, :3].T + query_T_match[:3, 3]
-        gap, _ = tree.query(moved, k=1, distance_upper_bound=config.icp_max_distance)
-        fitness = float(np.mean(gap <= config.fitness_distance)) if len(band) else 0.0
-        close = gap[np.isfinite(gap)]
-        rmse = float(np.sqrt(np.mean(close**2))) if len(close) else float('inf')
-
+        fitness, rmse = self._band_fitness(query, match, transform)
         source = self._icp_source(match)
         moved = source @ query_T_match[:3, :3].T + query_T_match[:3, 3]
         gap, nearest = tree.query(moved, k=1, distance_upper_bound=config.icp_max_distance / 2)
