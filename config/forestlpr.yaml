@@ -95,7 +95,7 @@ verification:
   max_points: 20000
   icp_source_points: 2000
   min_points: 50
-  min_correlation: 0.1
+  min_correlation: 0.13
   fitness_distance: 0.3
   max_offset: 3.0
   min_contrast: 0.015

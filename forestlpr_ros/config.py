@@ -366,7 +366,7 @@ class VerificationConfig:
     max_points: int = 20_000
     icp_source_points: int = 2000
     min_points: int = 50
-    min_correlation: float = 0.1
+    min_correlation: float = 0.13
     fitness_distance: float = 0.3
     max_offset: float = 3.0
     min_contrast: float = 0.015
