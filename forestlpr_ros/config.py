@@ -15,18 +15,18 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Any, ClassVar, Literal, TypeVar
 
 import yaml
 
 from forestlpr_ros.errors import BadConfig
+from forestlpr_ros.ros.node_config import NodeConfig
+from forestlpr_ros.schema import check_section, require, setting
 
 T = TypeVar('T')
 
-
-def _check(condition: bool, message: str) -> None:
-    if not condition:
-        raise BadConfig(message)
+#: Sections baked into a checkpoint: what the weights expect, never overridden.
+CHECKPOINT_SECTIONS: tuple[str, ...] = ('model', 'bev')
 
 
 @dataclass
@@ -39,16 +39,20 @@ class DenoiseConfig:
     ``voxel_size`` cells (fast; see preprocessing/denoise.py).
     """
 
-    enabled: bool = True
-    neighbors: int = 8
-    std_ratio: float = 3.0
-    method: Literal['voxel', 'statistical'] = 'voxel'
-    voxel_size: float = 0.5
+    WHERE: ClassVar[str] = 'preprocess.denoise'
+
+    enabled: bool = setting(True, doc='statistical outlier removal before ground segmentation')
+    neighbors: int = setting(8, ge=1, le=1000, doc='neighbours per point for outlier removal')
+    std_ratio: float = setting(
+        3.0, gt=0, le=100.0, doc='outlier if mean neighbour distance > mean + ratio * std'
+    )
+    method: Literal['voxel', 'statistical'] = setting(
+        'voxel', doc="'voxel' (block counts, fast) or 'statistical' (exact KD-tree)"
+    )
+    voxel_size: float = setting(0.5, gt=0, doc="cell size of the 'voxel' method (m)")
 
     def __post_init__(self) -> None:
-        _check(self.neighbors >= 1, f'denoise.neighbors must be >= 1, got {self.neighbors!r}')
-        _check(self.std_ratio > 0, f'denoise.std_ratio must be > 0, got {self.std_ratio!r}')
-        _check(self.voxel_size > 0, f'denoise.voxel_size must be > 0, got {self.voxel_size!r}')
+        check_section(self)
 
 
 @dataclass
@@ -59,63 +63,64 @@ class CSFConfig:
     lowest points (preprocessing/cloth.py, a few ms); ``grid_lift`` is how far it may rise
     per node spacing squared (stiffness: smaller spans trunks and shrubs more stiffly).
     ``method='library'``: the CSF library's own simulation (the paper's; ~250 ms), kept as
-    the reference; ``candidates`` and ``threads`` apply to it only.
+    the reference; ``candidates`` and ``threads`` apply to it only. ``candidates='lowest'``:
+    CSF on the lowest point of each cloth cell, then every point classified against that
+    cloth; ``'all'``: CSF on every point (see preprocessing/ground.py). ``threads``: OpenMP
+    threads inside CSF (1 is deterministic and immune to spin-wait contention).
     """
 
-    method: Literal['grid', 'library'] = 'grid'
-    grid_lift: float = 0.005
-    cloth_resolution: float = 0.3
-    rigidness: int = 3
-    time_step: float = 0.65
-    class_threshold: float = 0.5
-    iterations: int = 500
-    slope_smooth: bool = True
-    # 'lowest': CSF on the lowest point of each cloth cell, then every point classified against
-    # that cloth; 'all': CSF on every point (see preprocessing/ground.py for the difference).
-    candidates: Literal['lowest', 'all'] = 'lowest'
-    # OpenMP threads inside CSF: 1 is deterministic and immune to spin-wait contention.
-    threads: int = 1
+    WHERE: ClassVar[str] = 'preprocess.csf'
+
+    method: Literal['grid', 'library'] = setting(
+        'grid', doc="ground cloth: 'grid' (array cloth, fast) or 'library' (CSF itself)"
+    )
+    grid_lift: float = setting(
+        0.005, gt=0, le=1.0, doc="grid cloth's rise per node spacing squared (m; stiffness)"
+    )
+    cloth_resolution: float = setting(
+        0.3, ge=0.05, le=10.0, doc='CSF cloth grid resolution in metres (paper: 0.3)'
+    )
+    rigidness: int = setting(3, ge=1, le=3, doc='CSF cloth rigidness (1 steep .. 3 flat terrain)')
+    time_step: float = setting(0.65, gt=0, le=10.0, doc='CSF simulation time step')
+    class_threshold: float = setting(
+        0.5, gt=0, le=10.0, doc='CSF ground classification threshold in metres'
+    )
+    iterations: int = setting(500, ge=1, le=10000, doc='CSF maximum iterations')
+    slope_smooth: bool = setting(True, doc='CSF slope post-processing')
+    candidates: Literal['lowest', 'all'] = setting(
+        'lowest', doc='points CSF sees: the lowest of each cloth cell or all'
+    )
+    threads: int = setting(1, ge=1, doc='OpenMP threads inside the CSF library')
 
     def __post_init__(self) -> None:
-        _check(
-            self.method in ('grid', 'library'),
-            f"csf.method must be 'grid' or 'library', got {self.method!r}",
-        )
-        _check(
-            0 < self.grid_lift <= 1.0, f'csf.grid_lift must be in (0, 1] m, got {self.grid_lift!r}'
-        )
-        _check(self.threads >= 1, f'csf.threads must be >= 1, got {self.threads!r}')
-        _check(
-            0.05 <= self.cloth_resolution <= 10.0,
-            f'csf.cloth_resolution must be in [0.05, 10] m, got {self.cloth_resolution!r}',
-        )
-        _check(
-            self.rigidness in (1, 2, 3), f'csf.rigidness must be 1, 2 or 3, got {self.rigidness!r}'
-        )
-        _check(self.time_step > 0, f'csf.time_step must be > 0, got {self.time_step!r}')
-        _check(self.class_threshold > 0, 'csf.class_threshold must be > 0')
-        _check(1 <= self.iterations <= 10000, f'csf.iterations out of range: {self.iterations!r}')
+        check_section(self)
 
 
 @dataclass
 class HeightConfig:
     """Height-offset removal: h = z - inverse-square-weighted ground height nearby."""
 
-    radius: float = 3.0
-    radius_step: float = 1.0
-    radius_max: float = 10.0
-    method: Literal['terrain', 'exact'] = 'terrain'
-    terrain_cell: float = 0.5
+    WHERE: ClassVar[str] = 'preprocess.height'
+
+    radius: float = setting(
+        3.0, gt=0, le=100.0, doc='initial xy search radius for ground points (m)'
+    )
+    radius_step: float = setting(
+        1.0, gt=0, le=100.0, doc='radius growth when no ground point is found (m)'
+    )
+    radius_max: float = setting(
+        10.0, gt=0, le=1000.0, doc='largest search radius; points beyond it are dropped (m)'
+    )
+    method: Literal['terrain', 'exact'] = setting(
+        'terrain', doc='height normalisation: per-cell terrain model or exact formula'
+    )
+    terrain_cell: float = setting(0.5, gt=0, le=10.0, doc='terrain model cell size (m)')
 
     def __post_init__(self) -> None:
-        _check(self.radius > 0, f'height.radius must be > 0, got {self.radius!r}')
-        _check(self.radius_step > 0, f'height.radius_step must be > 0, got {self.radius_step!r}')
-        _check(
+        check_section(self)
+        require(
             self.radius_max >= self.radius,
             f'height.radius_max ({self.radius_max!r}) must be >= height.radius ({self.radius!r})',
-        )
-        _check(
-            self.terrain_cell > 0, f'height.terrain_cell must be > 0, got {self.terrain_cell!r}'
         )
 
 
@@ -123,42 +128,53 @@ class HeightConfig:
 class PreprocessConfig:
     """Points in the submap frame -> height-normalised points of the 1-6 m band."""
 
+    WHERE: ClassVar[str] = 'preprocess'
+
     denoise: DenoiseConfig = field(default_factory=DenoiseConfig)
     csf: CSFConfig = field(default_factory=CSFConfig)
     height: HeightConfig = field(default_factory=HeightConfig)
-    crop_radius: float = 30.0
-    h_min: float = 1.0
-    h_max: float = 6.0
-    min_points: int = 100
-    max_extent: float = 2000.0
-    min_ground_points: int = 10
+    crop_radius: float = setting(
+        30.0, gt=0, le=1000.0, doc='keep points within this xy radius of the sensor (m)'
+    )
+    h_min: float = setting(
+        1.0, ge=-10.0, le=100.0, doc='lowest normalised height kept (m above ground)'
+    )
+    h_max: float = setting(
+        6.0, ge=-10.0, le=100.0, doc='highest normalised height kept (m above ground)'
+    )
+    min_points: int = setting(
+        100, ge=1, le=100_000_000, doc='fewer points than this after preprocessing: rejected'
+    )
+    max_extent: float = setting(
+        2000.0, gt=0, le=1e6, doc='coordinates beyond this magnitude (m): submap rejected'
+    )
+    min_ground_points: int = setting(
+        10, ge=1, doc='fewer ground points than this: submap rejected'
+    )
 
     def __post_init__(self) -> None:
-        _check(
-            self.crop_radius > 0, f'preprocess.crop_radius must be > 0, got {self.crop_radius!r}'
-        )
-        _check(self.h_max > self.h_min, 'preprocess.h_max must be > preprocess.h_min')
-        _check(self.min_points >= 1, 'preprocess.min_points must be >= 1')
-        _check(self.max_extent > 0, 'preprocess.max_extent must be > 0')
-        _check(self.min_ground_points >= 1, 'preprocess.min_ground_points must be >= 1')
+        check_section(self)
+        require(self.h_max > self.h_min, 'preprocess.h_max must be > preprocess.h_min')
 
 
 @dataclass
 class BevConfig:
     """BEV density slices: S slices of dh metres, cells of res metres over size metres."""
 
-    size: float = 60.0
-    resolution: float = 0.5
-    z_min: float = 1.0
-    slice_height: float = 1.0
-    num_slices: int = 5
+    WHERE: ClassVar[str] = 'bev'
+
+    size: float = setting(60.0, gt=0, le=1000.0, doc='BEV image extent, centred on the sensor (m)')
+    resolution: float = setting(0.5, gt=0, le=10.0, doc='BEV cell size (m)')
+    z_min: float = setting(
+        1.0, ge=-10.0, le=100.0, doc='bottom of the lowest BEV slice (m above ground)'
+    )
+    slice_height: float = setting(1.0, gt=0, le=100.0, doc='height of one BEV slice (m)')
+    num_slices: int = setting(5, ge=1, le=64, doc='number of BEV density slices')
 
     def __post_init__(self) -> None:
-        _check(self.size > 0 and self.resolution > 0, 'bev.size and bev.resolution must be > 0')
-        _check(self.num_slices >= 1, f'bev.num_slices must be >= 1, got {self.num_slices!r}')
-        _check(self.slice_height > 0, 'bev.slice_height must be > 0')
+        check_section(self)
         cells = self.size / self.resolution
-        _check(
+        require(
             abs(cells - round(cells)) < 1e-6,
             f'bev.size / bev.resolution must be a whole number of cells, got {cells!r}',
         )
@@ -174,41 +190,50 @@ class BevConfig:
 
 @dataclass
 class ModelConfig:
-    """The ForestLPR network (paper preset by default; see forestlpr_ros.model.presets)."""
+    """The ForestLPR network (paper preset by default; see forestlpr_ros.model.presets).
 
-    variant: Literal['paper', 'single', 'concat', 'maxpool', 'no_interaction'] = 'paper'
-    # 'patch': DeiT's patch embedding (the paper's); 'conv': a small convolutional stem with
-    # the same token grid (forestlpr_ros.model.network.ConvStem)
-    stem: Literal['patch', 'conv'] = 'patch'
-    image_size: int = 480
-    patch_size: int = 16
-    embed_dim: int = 384
-    depth: int = 12
-    num_heads: int = 6
-    mlp_ratio: float = 4.0
-    levels: tuple[int, ...] = (2, 7, 12)
-    output_dim: int = 1024
-    gem_p: float = 3.0
+    ``stem='patch'``: DeiT's patch embedding (the paper's); ``'conv'``: a small
+    convolutional stem with the same token grid (forestlpr_ros.model.network.ConvStem).
+    """
+
+    WHERE: ClassVar[str] = 'model'
+
+    variant: Literal['paper', 'single', 'concat', 'maxpool', 'no_interaction'] = setting(
+        'paper', doc='network variant (paper or an ablation)'
+    )
+    stem: Literal['patch', 'conv'] = setting(
+        'patch', doc="token stem: DeiT's patch embedding or a small convolutional stem"
+    )
+    image_size: int = setting(
+        480, ge=16, le=4096, doc='network input size in pixels (slices are resized)'
+    )
+    patch_size: int = setting(16, ge=1, le=256, doc='ViT patch size in pixels')
+    embed_dim: int = setting(384, ge=8, le=4096, doc='ViT token width')
+    depth: int = setting(12, ge=1, le=64, doc='ViT layers')
+    num_heads: int = setting(6, ge=1, le=64, doc='ViT attention heads')
+    mlp_ratio: float = setting(4.0, ge=0.5, le=16.0, doc='ViT MLP width / token width')
+    levels: tuple[int, ...] = setting(
+        (2, 7, 12), doc='ViT layers whose tokens are concatenated (1-based)'
+    )
+    output_dim: int = setting(1024, ge=1, le=16384, doc='descriptor dimension D')
+    gem_p: float = setting(3.0, ge=0.1, le=100.0, doc='GeM pooling exponent')
 
     def __post_init__(self) -> None:
         self.levels = tuple(self.levels)
-        _check(
+        check_section(self)
+        require(
             self.image_size % self.patch_size == 0,
             'model.image_size must be a multiple of model.patch_size',
         )
-        _check(
+        require(
             self.embed_dim % self.num_heads == 0,
             'model.embed_dim must be a multiple of model.num_heads',
         )
-        _check(
-            self.stem in ('patch', 'conv'), f"model.stem must be 'patch' or 'conv': {self.stem!r}"
-        )
-        _check(len(self.levels) >= 1, 'model.levels must name at least one layer')
-        _check(
+        require(len(self.levels) >= 1, 'model.levels must name at least one layer')
+        require(
             all(1 <= level <= self.depth for level in self.levels),
             f'model.levels must lie in [1, depth={self.depth}], got {self.levels!r}',
         )
-        _check(self.output_dim >= 1, 'model.output_dim must be >= 1')
 
 
 @dataclass
@@ -223,46 +248,49 @@ class DatabaseConfig:
     query (0 disables either); entries of other runs have no time exclusion.
     ``search_scope``: 'all', 'same_run' (loop closure only) or 'other_runs'
     (re-localisation only). ``threads``: faiss OpenMP threads (0 keeps faiss' default; 1 is
-    the fastest for one query at a time on a shared CPU).
+    the fastest for one query at a time on a shared CPU). The index's structure is fixed
+    once built; the search settings may change while the node runs.
     """
 
-    index: Literal['flat', 'hnsw', 'ivf'] = 'flat'
-    hnsw_m: int = 32
-    hnsw_ef_search: int = 64
-    exclude_recent_s: float = 600.0
-    exclude_recent_n: int = 0
-    top_k: int = 25
-    ivf_nlist: int = 1024
-    ivf_nprobe: int = 16
-    ivf_train_size: int = 50_000
-    search_scope: Literal['all', 'same_run', 'other_runs'] = 'all'
-    threads: int = 1
+    WHERE: ClassVar[str] = 'database'
+
+    index: Literal['flat', 'hnsw', 'ivf'] = setting(
+        'flat', doc='faiss index: exact inner product (flat) or approximate (hnsw, ivf)'
+    )
+    hnsw_m: int = setting(32, ge=2, le=256, doc='HNSW graph degree')
+    hnsw_ef_search: int = setting(64, ge=1, le=100_000, live=True, doc='HNSW search breadth')
+    exclude_recent_s: float = setting(
+        600.0, ge=0, le=1e9, live=True,
+        doc='only submaps older than the query by this much match (s)',
+    )  # fmt: skip
+    exclude_recent_n: int = setting(
+        0, ge=0, le=1_000_000_000, live=True,
+        doc='only submaps at least this many submaps back match',
+    )  # fmt: skip
+    top_k: int = setting(25, ge=1, le=10_000, live=True, doc='candidates retrieved per query')
+    ivf_nlist: int = setting(1024, ge=1, le=1_000_000, doc='IVF inverted lists (ivf index)')
+    ivf_nprobe: int = setting(16, ge=1, le=1_000_000, live=True, doc='IVF lists probed per query')
+    ivf_train_size: int = setting(
+        50_000, ge=1, le=1_000_000_000,
+        doc='entries before the IVF index is trained (exact until then)',
+    )  # fmt: skip
+    search_scope: Literal['all', 'same_run', 'other_runs'] = setting(
+        'all', live=True, doc='which mapping runs a query may match'
+    )
+    threads: int = setting(
+        1, ge=0, le=1024, live=True, doc='faiss OpenMP threads (0: faiss default)'
+    )
 
     def __post_init__(self) -> None:
-        _check(
-            self.exclude_recent_s >= 0,
-            f'database.exclude_recent_s must be >= 0, got {self.exclude_recent_s!r}',
-        )
-        _check(
-            self.exclude_recent_n >= 0,
-            f'database.exclude_recent_n must be >= 0, got {self.exclude_recent_n!r}',
-        )
-        _check(self.top_k >= 1, f'database.top_k must be >= 1, got {self.top_k!r}')
-        _check(self.hnsw_m >= 2, f'database.hnsw_m must be >= 2, got {self.hnsw_m!r}')
-        _check(
-            self.hnsw_ef_search >= 1,
-            f'database.hnsw_ef_search must be >= 1, got {self.hnsw_ef_search!r}',
-        )
-        _check(self.ivf_nlist >= 1, f'database.ivf_nlist must be >= 1, got {self.ivf_nlist!r}')
-        _check(
-            1 <= self.ivf_nprobe <= self.ivf_nlist,
+        check_section(self)
+        require(
+            self.ivf_nprobe <= self.ivf_nlist,
             f'database.ivf_nprobe must be in [1, ivf_nlist], got {self.ivf_nprobe!r}',
         )
-        _check(
+        require(
             self.ivf_train_size >= self.ivf_nlist,
             f'database.ivf_train_size must be >= ivf_nlist, got {self.ivf_train_size!r}',
         )
-        _check(self.threads >= 0, f'database.threads must be >= 0, got {self.threads!r}')
 
 
 @dataclass
@@ -283,29 +311,30 @@ class PolicyConfig:
     metadata.
     """
 
-    distance_threshold: float = 2.0
-    ratio_test: float = 0.0
-    ratio_min_separation_s: float = 30.0
-    min_spacing_s: float = 0.0
-    ratio_min_separation_m: float = 10.0
+    WHERE: ClassVar[str] = 'policy'
+
+    distance_threshold: float = setting(
+        2.0, ge=0.0, le=2.0, live=True,
+        doc='accept the top-1 below this cosine distance (1 - cos)',
+    )  # fmt: skip
+    ratio_test: float = setting(
+        0.0, ge=0.0, le=1.0, live=True,
+        doc='ratio test best / best-other-place distance (0: off)',
+    )  # fmt: skip
+    ratio_min_separation_s: float = setting(
+        30.0, ge=0.0, le=1e9, live=True,
+        doc='a "different place" for the ratio test is this far (s)',
+    )  # fmt: skip
+    min_spacing_s: float = setting(
+        0.0, ge=0.0, le=1e9, live=True, doc='minimum time between two published closures (s)'
+    )
+    ratio_min_separation_m: float = setting(
+        10.0, ge=0.0, le=1e6, live=True,
+        doc='a "different place" for the ratio test is this far (m)',
+    )  # fmt: skip
 
     def __post_init__(self) -> None:
-        _check(
-            0.0 <= self.distance_threshold <= 2.0,
-            f'policy.distance_threshold must be in [0, 2], got {self.distance_threshold!r}',
-        )
-        _check(
-            0.0 <= self.ratio_test <= 1.0,
-            f'policy.ratio_test must be in [0, 1] (0 disables), got {self.ratio_test!r}',
-        )
-        _check(
-            self.ratio_min_separation_s >= 0 and self.ratio_min_separation_m >= 0,
-            'policy.ratio_min_separation_s and policy.ratio_min_separation_m must be >= 0',
-        )
-        _check(
-            self.min_spacing_s >= 0,
-            f'policy.min_spacing_s must be >= 0, got {self.min_spacing_s!r}',
-        )
+        check_section(self)
 
 
 @dataclass
@@ -333,139 +362,98 @@ class VerificationConfig:
     cells), so the candidates verified are those whose trunks line up best; 0 or 1 keeps the
     descriptor's order. Re-ranked candidates whose correlation is below
     ``rerank_min_correlation`` are not verified at all (another place: it saves the
-    registration's time).
+    registration's time). Every field may change while the node runs.
     """
 
-    enabled: bool = True
-    candidates: int = 3
-    rerank_top_k: int = 25
-    rerank_cell: float = 1.0
-    rerank_yaw_steps: int = 36
-    rerank_max_shift: float = 4.0
-    rerank_min_correlation: float = 0.25
-    yaw_steps: int = 72
-    icp_max_distance: float = 1.0
-    icp_iterations: int = 30
-    voxel_size: float = 0.3
-    min_fitness: float = 0.3
-    max_rmse: float = 0.5
-    ground_voxel_size: float = 1.0
-    coarse_cell: float = 1.0
-    max_translation: float = 15.0
-    refine_candidates: int = 3
-    normal_radius: float = 1.0
-    max_points: int = 20_000
-    icp_source_points: int = 2000
-    min_points: int = 50
-    min_correlation: float = 0.25
-    fitness_distance: float = 0.3
-    max_offset: float = 3.0
+    WHERE: ClassVar[str] = 'verification'
+
+    enabled: bool = setting(
+        True, live=True, doc='geometric verification (BEV correlation + ICP) of candidates'
+    )
+    candidates: int = setting(
+        3, ge=1, le=100, live=True, doc='matches verified, nearest first, until one is accepted'
+    )
+    rerank_top_k: int = setting(
+        25, ge=0, live=True, doc='nearest matches re-ranked by band-image correlation (0: off)'
+    )
+    rerank_cell: float = setting(1.0, gt=0, live=True, doc='cell size of the re-ranking (m)')
+    rerank_yaw_steps: int = setting(36, ge=4, live=True, doc='yaws tried by the re-ranking')
+    rerank_max_shift: float = setting(
+        4.0, ge=0, live=True, doc='largest shift the re-ranking searches (m)'
+    )
+    rerank_min_correlation: float = setting(
+        0.25, ge=0.0, le=1.0, live=True, doc='re-ranked candidates below this are not verified'
+    )
+    yaw_steps: int = setting(
+        72, ge=4, le=3600, live=True, doc='yaw hypotheses tried by the BEV correlation'
+    )
+    icp_max_distance: float = setting(
+        1.0, gt=0, le=100.0, live=True, doc='ICP correspondence distance (m)'
+    )
+    icp_iterations: int = setting(30, ge=1, le=10_000, live=True, doc='ICP iterations')
+    voxel_size: float = setting(
+        0.3, gt=0, le=10.0, live=True, doc='voxel size of the registration clouds (m)'
+    )
+    min_fitness: float = setting(
+        0.3, ge=0.0, le=1.0, live=True, doc='reject below this ICP fitness (inlier fraction)'
+    )
+    max_rmse: float = setting(
+        0.5, gt=0, le=100.0, live=True, doc='reject above this ICP inlier RMSE (m)'
+    )
+    ground_voxel_size: float = setting(
+        1.0, gt=0, le=100.0, live=True, doc='voxel size of the ground points for ICP (m)'
+    )
+    coarse_cell: float = setting(
+        1.0, gt=0, le=100.0, live=True,
+        doc='cell size of the coarse yaw / translation search (m)',
+    )  # fmt: skip
+    max_translation: float = setting(
+        15.0, gt=0, le=1000.0, live=True,
+        doc='largest translation the BEV correlation searches (m)',
+    )  # fmt: skip
+    refine_candidates: int = setting(
+        3, ge=1, le=1000, live=True, doc='coarse yaw hypotheses refined at BEV resolution'
+    )
+    normal_radius: float = setting(
+        1.0, gt=0, le=100.0, live=True,
+        doc='normal estimation radius for point-to-plane ICP (m)',
+    )  # fmt: skip
+    max_points: int = setting(
+        20_000, ge=1, le=100_000_000, live=True, doc='at most this many points per cloud in ICP'
+    )
+    icp_source_points: int = setting(
+        2000, ge=10, live=True, doc='query points ICP aligns per iteration'
+    )
+    min_points: int = setting(
+        50, ge=1, le=100_000_000, live=True,
+        doc='fewer points than this: the pair cannot be verified',
+    )  # fmt: skip
+    min_correlation: float = setting(
+        0.25, ge=0.0, le=1.0, live=True, doc='reject below this BEV correlation'
+    )
+    fitness_distance: float = setting(
+        0.3, gt=0, live=True, doc='a query point within this of a match point fits (m)'
+    )
+    max_offset: float = setting(
+        3.0, gt=0, live=True, doc='reject a verified horizontal offset above this (m)'
+    )
 
     def __post_init__(self) -> None:
-        _check(
-            self.candidates >= 1,
-            f'verification.candidates must be >= 1, got {self.candidates!r}',
-        )
-        _check(
-            self.max_offset > 0, f'verification.max_offset must be > 0, got {self.max_offset!r}'
-        )
-        _check(
-            self.rerank_top_k >= 0,
-            f'verification.rerank_top_k must be >= 0, got {self.rerank_top_k!r}',
-        )
-        _check(
-            self.rerank_cell > 0 and self.rerank_max_shift >= 0 and self.rerank_yaw_steps >= 4,
-            'verification.rerank_cell must be > 0, rerank_max_shift >= 0, rerank_yaw_steps >= 4',
-        )
-        _check(
-            0.0 <= self.rerank_min_correlation <= 1.0,
-            'verification.rerank_min_correlation must be in [0, 1], '
-            f'got {self.rerank_min_correlation!r}',
-        )
-        _check(self.yaw_steps >= 4, f'verification.yaw_steps must be >= 4, got {self.yaw_steps!r}')
-        _check(
-            self.icp_max_distance > 0 and self.voxel_size > 0 and self.ground_voxel_size > 0,
-            'verification.icp_max_distance, voxel_size and ground_voxel_size must be > 0',
-        )
-        _check(self.icp_iterations >= 1, 'verification.icp_iterations must be >= 1')
-        _check(
-            0.0 <= self.min_fitness <= 1.0,
-            f'verification.min_fitness must be in [0, 1], got {self.min_fitness!r}',
-        )
-        _check(self.max_rmse > 0, f'verification.max_rmse must be > 0, got {self.max_rmse!r}')
-        _check(
-            self.coarse_cell > 0 and self.max_translation > 0 and self.normal_radius > 0,
-            'verification.coarse_cell, max_translation and normal_radius must be > 0',
-        )
-        _check(self.refine_candidates >= 1, 'verification.refine_candidates must be >= 1')
-        _check(
-            0.0 <= self.min_correlation <= 1.0,
-            f'verification.min_correlation must be in [0, 1], got {self.min_correlation!r}',
-        )
-        _check(self.icp_source_points >= 10, 'verification.icp_source_points must be >= 10')
-        _check(
-            0 < self.fitness_distance <= self.icp_max_distance,
+        check_section(self)
+        require(
+            self.fitness_distance <= self.icp_max_distance,
             'verification.fitness_distance must be in (0, icp_max_distance]',
         )
-        _check(
-            self.max_points >= self.min_points >= 1,
+        require(
+            self.max_points >= self.min_points,
             'verification.max_points must be >= verification.min_points >= 1',
         )
 
 
 @dataclass
-class NodeConfig:
-    """ROS-side settings of lpr_node (topics, QoS, queue, persistence, sessions).
-
-    ``session_jump_s``: a submap stamped more than this before the previous one (a bag
-    played again, a clock reset) starts a new session instead of being rejected; smaller
-    steps back are out-of-order submaps and are rejected.
-    """
-
-    submap_topic: str = 'submap'
-    odom_topic: str = ''
-    reliability: Literal['reliable', 'best_effort'] = 'reliable'
-    qos_depth: int = 5
-    queue_size: int = 4
-    checkpoint: str = ''
-    database_path: str = ''
-    autosave_period_s: float = 0.0
-    max_points: int = 5_000_000
-    odom_tolerance_s: float = 0.5
-    diagnostics_period_s: float = 1.0
-    marker_frame: str = ''
-    session_jump_s: float = 5.0
-
-    def __post_init__(self) -> None:
-        _check(self.qos_depth >= 1, f'node.qos_depth must be >= 1, got {self.qos_depth!r}')
-        _check(self.queue_size >= 1, f'node.queue_size must be >= 1, got {self.queue_size!r}')
-        _check(self.max_points >= 1, f'node.max_points must be >= 1, got {self.max_points!r}')
-        _check(
-            self.autosave_period_s >= 0,
-            f'node.autosave_period_s must be >= 0, got {self.autosave_period_s!r}',
-        )
-        _check(
-            self.autosave_period_s == 0 or bool(self.database_path),
-            f'node.autosave_period_s is {self.autosave_period_s!r} but node.database_path is '
-            'empty: set a database folder or autosave_period_s 0',
-        )
-        _check(
-            self.session_jump_s >= 0,
-            f'node.session_jump_s must be >= 0, got {self.session_jump_s!r}',
-        )
-        _check(
-            self.odom_tolerance_s >= 0,
-            f'node.odom_tolerance_s must be >= 0, got {self.odom_tolerance_s!r}',
-        )
-        _check(
-            self.diagnostics_period_s > 0,
-            f'node.diagnostics_period_s must be > 0, got {self.diagnostics_period_s!r}',
-        )
-
-
-@dataclass
 class ForestLPRConfig:
-    """The whole pipeline configuration: one section per stage."""
+    """The whole pipeline configuration: one section per stage, and the node's own
+    (defined beside the node, forestlpr_ros/ros/node_config.py; it imports nothing of ROS)."""
 
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
     bev: BevConfig = field(default_factory=BevConfig)
@@ -476,7 +464,7 @@ class ForestLPRConfig:
     node: NodeConfig = field(default_factory=NodeConfig)
 
     def __post_init__(self) -> None:
-        _check(
+        require(
             self.preprocess.h_min <= self.bev.z_min
             and self.bev.z_max <= self.preprocess.h_max + 1e-9,
             'bev slices must lie inside [preprocess.h_min, preprocess.h_max]',
@@ -648,14 +636,31 @@ def dump_config(config: Any) -> str:
     return yaml.safe_dump(to_dict(config), sort_keys=False, default_flow_style=False)
 
 
+def checkpoint_section_differences(stored: ForestLPRConfig, config: ForestLPRConfig) -> list[str]:
+    """The checkpoint sections (:data:`CHECKPOINT_SECTIONS`) in which ``config`` differs from
+    the checkpoint's ``stored`` configuration."""
+    return [name for name in CHECKPOINT_SECTIONS if getattr(stored, name) != getattr(config, name)]
+
+
 def check_checkpoint_sections(stored: ForestLPRConfig, config: ForestLPRConfig) -> None:
-    """The model and bev sections must be the checkpoint's (what the weights expect)."""
-    for name in ('model', 'bev'):
-        if getattr(stored, name) != getattr(config, name):
-            raise BadConfig(
-                f"configuration section {name!r} differs from the checkpoint's: "
-                f'{getattr(config, name)!r} vs {getattr(stored, name)!r}'
-            )
+    """The checkpoint sections must be the checkpoint's (what the weights expect)."""
+    for name in checkpoint_section_differences(stored, config):
+        raise BadConfig(
+            f"configuration section {name!r} differs from the checkpoint's: "
+            f'{getattr(config, name)!r} vs {getattr(stored, name)!r}'
+        )
+
+
+def with_checkpoint_sections(config: ForestLPRConfig, stored: ForestLPRConfig) -> ForestLPRConfig:
+    """``config`` with the checkpoint sections taken from the checkpoint's ``stored`` one."""
+    return dataclasses.replace(
+        config, **{name: getattr(stored, name) for name in CHECKPOINT_SECTIONS}
+    )
+
+
+def is_checkpoint_field(dotted: str) -> bool:
+    """Whether the dotted name lies in a checkpoint section (``model.depth``, ``bev``)."""
+    return dotted.split('.', 1)[0] in CHECKPOINT_SECTIONS
 
 
 def config_hash(*sections: Any) -> str:

@@ -33,7 +33,13 @@ from typing import Any
 
 import numpy as np
 
-from forestlpr_ros.config import ForestLPRConfig, check_checkpoint_sections, with_overrides
+from forestlpr_ros.config import (
+    ForestLPRConfig,
+    check_checkpoint_sections,
+    flatten,
+    is_checkpoint_field,
+    with_overrides,
+)
 from forestlpr_ros.database.place_db import Match, PlaceDatabase
 from forestlpr_ros.errors import BadConfig, BadDatabase, BadPointCloud
 from forestlpr_ros.loop_closure.policy import CandidatePolicy, PolicyDecision
@@ -46,9 +52,6 @@ from forestlpr_ros.loop_closure.verification import (
 
 logger = logging.getLogger(__name__)
 
-#: Configuration sections baked into a checkpoint: overriding them would feed the model
-#: inputs it was not trained on (or of the wrong shape).
-CHECKPOINT_SECTIONS = ('model.', 'bev.')
 _GEOMETRY_CACHE = 64
 #: Re-ranking images kept (a few KB each): the newest entries are the likely candidates.
 _RERANK_CACHE = 4096
@@ -107,15 +110,13 @@ class LoopClosureDetector:
                 identity = descriptor_identity(config, model) if model is not None else None
             if identity is None:
                 identity = descriptor_identity(config)
-        from forestlpr_ros.bev import bev_slices
-        from forestlpr_ros.preprocessing import Preprocessor
+        from forestlpr_ros.frontend import Frontend
 
         self.config = config
         self.extractor = extractor
         self.identity: str = identity
         self.dim = int(extractor.dim)
-        self._bev_slices = bev_slices
-        self.preprocessor = Preprocessor(config.preprocess)
+        self.frontend = Frontend(config)
         self.policy = CandidatePolicy(config.policy)
         self.verifier = GeometricVerifier(config.verification, config.bev)
         self._database = PlaceDatabase(self.dim, self.identity, config.database)
@@ -141,7 +142,7 @@ class LoopClosureDetector:
 
         loaded = load_checkpoint(path or default_checkpoint_path())
         overrides = dict(overrides or {})
-        baked = sorted(k for k in overrides if k.startswith(CHECKPOINT_SECTIONS))
+        baked = sorted(k for k in overrides if is_checkpoint_field(k))
         if baked:
             raise BadConfig(
                 f'{baked[0]!r} is fixed by the checkpoint {str(loaded.path or path)!r} '
@@ -149,6 +150,26 @@ class LoopClosureDetector:
             )
         config = with_overrides(loaded.config, overrides) if overrides else loaded.config
         return cls(config, checkpoint=loaded)
+
+    def update_config(self, config: ForestLPRConfig) -> None:
+        """Take ``config``'s run-time settings (policy, verification, database search):
+        every stage reads its section on each call. A field that is not ``live`` (it shapes
+        the descriptors or the index already built) must stay as it is: BadConfig."""
+        from forestlpr_ros.schema import leaf_fields
+
+        specs = leaf_fields(ForestLPRConfig)
+        before, after = flatten(self.config), flatten(config)
+        fixed = sorted(
+            name
+            for name, value in after.items()
+            if before[name] != value and not name.startswith('node.') and not specs[name].live
+        )
+        if fixed:
+            raise BadConfig(f'{fixed[0]!r} is fixed once the detector is built')
+        self.config = config
+        self.policy.config = config.policy
+        self.verifier.config = config.verification
+        self._database.config = config.database
 
     # -- state ----------------------------------------------------------------------------
 
@@ -198,23 +219,23 @@ class LoopClosureDetector:
 
     def describe(self, points: np.ndarray) -> np.ndarray:
         """(N,3) float32 submap points -> (D,) float32 unit descriptor (no database)."""
-        result = self.preprocessor.run(points)
-        return self.extractor.describe(self._bev_slices(result.points, self.config.bev))
+        return self.extractor.describe(self.frontend.slices(points))
 
     def prepare(self, points: np.ndarray) -> PreparedSubmap:
         """The per-submap work that needs no database: preprocessing, BEV, descriptor and
         verification geometry. Bad input raises BadPointCloud."""
+        seen = self.frontend.run(points)
         times = [time.perf_counter()]
-        result = self.preprocessor.run(points)
+        descriptor = self.extractor.describe(seen.slices)
         times.append(time.perf_counter())
-        slices = self._bev_slices(result.points, self.config.bev)
+        geometry = self._prepare_geometry(seen.result)
         times.append(time.perf_counter())
-        descriptor = self.extractor.describe(slices)
-        times.append(time.perf_counter())
-        geometry = self._prepare_geometry(result)
-        times.append(time.perf_counter())
-        stages = ('preprocess', 'bev', 'model', 'geometry')
-        timings = {name: (b - a) * 1e3 for name, a, b in zip(stages, times, times[1:])}
+        timings = {
+            'preprocess': seen.preprocess_ms,
+            'bev': seen.bev_ms,
+            'model': (times[1] - times[0]) * 1e3,
+            'geometry': (times[2] - times[1]) * 1e3,
+        }
         return PreparedSubmap(np.asarray(descriptor, np.float32), geometry, timings)
 
     def process(

@@ -59,13 +59,15 @@ from rclpy.signals import SignalHandlerOptions
 from forestlpr_ros import __version__
 from forestlpr_ros.config import (
     ForestLPRConfig,
-    NodeConfig,
     check_checkpoint_sections,
+    checkpoint_section_differences,
     load_config,
+    with_checkpoint_sections,
     with_overrides,
 )
 from forestlpr_ros.errors import BadConfig, BadPointCloud, ForestLPRError
 from forestlpr_ros.ros import messages, params, qos
+from forestlpr_ros.ros.node_config import NodeConfig
 
 NS_PER_S = 1_000_000_000
 STAGES = ('preprocess', 'bev', 'model', 'search', 'verify', 'total')
@@ -414,10 +416,11 @@ class LprNode(Node):
         checkpoint_path = Path(checkpoint) if checkpoint else default_checkpoint_path()
         loaded = load_checkpoint(checkpoint_path)
         trained = loaded.config
-        if base is not None and (base.model != trained.model or base.bev != trained.bev):
+        differing = checkpoint_section_differences(trained, base) if base is not None else []
+        if differing:
             self.get_logger().warning(
-                f'{config_file!r}: its bev/model sections differ from the checkpoint; the '
-                "checkpoint's are used"
+                f'{config_file!r}: its {"/".join(differing)} sections differ from the '
+                "checkpoint; the checkpoint's are used"
             )
         node_defaults = base.node if base is not None else NodeConfig()
         defaults = _start_defaults(trained, base, node_defaults, checkpoint)
@@ -439,21 +442,16 @@ class LprNode(Node):
         changed = params.changed_fields(self.config, new)
         if not changed:
             return SetParametersResult(successful=True)
-        with self._lock:
-            self._apply_config(new)
+        try:
+            with self._lock:
+                self.detector.update_config(new)
+        except ForestLPRError as err:
+            return SetParametersResult(successful=False, reason=str(err))
         self.config = new
         self.get_logger().info(f'parameters changed: {changed!r}')
         if 'node.autosave_period_s' in changed:
             self._set_autosave(new.node.autosave_period_s, self._timers_group)
         return SetParametersResult(successful=True)
-
-    def _apply_config(self, config: ForestLPRConfig) -> None:
-        """Hand the run-time-changeable sections (policy, verification, database search
-        settings) to the detector's stages, which read their ``config`` on every call."""
-        self.detector.config = config
-        self.detector.policy.config = config.policy
-        self.detector.verifier.config = config.verification
-        self.detector.database.config = config.database
 
     def _set_autosave(self, period_s: float, group: Any) -> None:
         if self._autosave_timer is not None:
@@ -762,18 +760,11 @@ def _start_defaults(
     node_defaults: NodeConfig,
     checkpoint: str,
 ) -> ForestLPRConfig:
-    """The configuration before the start values: bev and model from the checkpoint, the
-    other sections from ``config_file`` when given, else from the checkpoint."""
+    """The configuration before the start values: the checkpoint sections from the
+    checkpoint, the others from ``config_file`` when given, else from the checkpoint."""
     source = base if base is not None else trained
-    return ForestLPRConfig(
-        preprocess=source.preprocess,
-        bev=trained.bev,
-        model=trained.model,
-        database=source.database,
-        policy=source.policy,
-        verification=source.verification,
-        node=dataclasses.replace(node_defaults, checkpoint=checkpoint),
-    )
+    node = dataclasses.replace(node_defaults, checkpoint=checkpoint)
+    return dataclasses.replace(with_checkpoint_sections(source, trained), node=node)
 
 
 def _holds_database(path: Path) -> bool:

@@ -22,8 +22,8 @@ from rclpy.qos import (
     ReliabilityPolicy,
 )
 
-from forestlpr_ros.config import NodeConfig
 from forestlpr_ros.errors import BadConfig
+from forestlpr_ros.ros.node_config import NodeConfig
 
 RELIABILITY = {
     'reliable': ReliabilityPolicy.RELIABLE,
