@@ -21,7 +21,7 @@ import yaml
 
 from forestlpr_ros.errors import BadConfig
 from forestlpr_ros.ros.node_config import NodeConfig
-from forestlpr_ros.schema import check_section, require, setting
+from forestlpr_ros.schema import check_section, live_setting, require, setting
 
 T = TypeVar('T')
 
@@ -41,15 +41,15 @@ class DenoiseConfig:
 
     WHERE: ClassVar[str] = 'preprocess.denoise'
 
-    enabled: bool = setting(True, doc='statistical outlier removal before ground segmentation')
-    neighbors: int = setting(8, ge=1, le=1000, doc='neighbours per point for outlier removal')
+    enabled: bool = setting(True, '', 'statistical outlier removal before ground segmentation')
+    neighbors: int = setting(8, '[1, 1000]', 'neighbours per point for outlier removal')
     std_ratio: float = setting(
-        3.0, gt=0, le=100.0, doc='outlier if mean neighbour distance > mean + ratio * std'
+        3.0, '(0, 100]', 'outlier if mean neighbour distance > mean + ratio * std'
     )
     method: Literal['voxel', 'statistical'] = setting(
-        'voxel', doc="'voxel' (block counts, fast) or 'statistical' (exact KD-tree)"
+        'voxel', '', "'voxel' (block counts, fast) or 'statistical' (exact KD-tree)"
     )
-    voxel_size: float = setting(0.5, gt=0, doc="cell size of the 'voxel' method (m)")
+    voxel_size: float = setting(0.5, '(0, inf)', "cell size of the 'voxel' method (m)")
 
     def __post_init__(self) -> None:
         check_section(self)
@@ -72,25 +72,25 @@ class CSFConfig:
     WHERE: ClassVar[str] = 'preprocess.csf'
 
     method: Literal['grid', 'library'] = setting(
-        'grid', doc="ground cloth: 'grid' (array cloth, fast) or 'library' (CSF itself)"
+        'grid', '', "ground cloth: 'grid' (array cloth, fast) or 'library' (CSF itself)"
     )
     grid_lift: float = setting(
-        0.005, gt=0, le=1.0, doc="grid cloth's rise per node spacing squared (m; stiffness)"
+        0.005, '(0, 1]', "grid cloth's rise per node spacing squared (m; stiffness)"
     )
     cloth_resolution: float = setting(
-        0.3, ge=0.05, le=10.0, doc='CSF cloth grid resolution in metres (paper: 0.3)'
+        0.3, '[0.05, 10]', 'CSF cloth grid resolution in metres (paper: 0.3)'
     )
-    rigidness: int = setting(3, ge=1, le=3, doc='CSF cloth rigidness (1 steep .. 3 flat terrain)')
-    time_step: float = setting(0.65, gt=0, le=10.0, doc='CSF simulation time step')
+    rigidness: int = setting(3, '[1, 3]', 'CSF cloth rigidness (1 steep .. 3 flat terrain)')
+    time_step: float = setting(0.65, '(0, 10]', 'CSF simulation time step')
     class_threshold: float = setting(
-        0.5, gt=0, le=10.0, doc='CSF ground classification threshold in metres'
+        0.5, '(0, 10]', 'CSF ground classification threshold in metres'
     )
-    iterations: int = setting(500, ge=1, le=10000, doc='CSF maximum iterations')
-    slope_smooth: bool = setting(True, doc='CSF slope post-processing')
+    iterations: int = setting(500, '[1, 10000]', 'CSF maximum iterations')
+    slope_smooth: bool = setting(True, '', 'CSF slope post-processing')
     candidates: Literal['lowest', 'all'] = setting(
-        'lowest', doc='points CSF sees: the lowest of each cloth cell or all'
+        'lowest', '', 'points CSF sees: the lowest of each cloth cell or all'
     )
-    threads: int = setting(1, ge=1, doc='OpenMP threads inside the CSF library')
+    threads: int = setting(1, '[1, inf)', 'OpenMP threads inside the CSF library')
 
     def __post_init__(self) -> None:
         check_section(self)
@@ -102,19 +102,17 @@ class HeightConfig:
 
     WHERE: ClassVar[str] = 'preprocess.height'
 
-    radius: float = setting(
-        3.0, gt=0, le=100.0, doc='initial xy search radius for ground points (m)'
-    )
+    radius: float = setting(3.0, '(0, 100]', 'initial xy search radius for ground points (m)')
     radius_step: float = setting(
-        1.0, gt=0, le=100.0, doc='radius growth when no ground point is found (m)'
+        1.0, '(0, 100]', 'radius growth when no ground point is found (m)'
     )
     radius_max: float = setting(
-        10.0, gt=0, le=1000.0, doc='largest search radius; points beyond it are dropped (m)'
+        10.0, '(0, 1000]', 'largest search radius; points beyond it are dropped (m)'
     )
     method: Literal['terrain', 'exact'] = setting(
-        'terrain', doc='height normalisation: per-cell terrain model or exact formula'
+        'terrain', '', 'height normalisation: per-cell terrain model or exact formula'
     )
-    terrain_cell: float = setting(0.5, gt=0, le=10.0, doc='terrain model cell size (m)')
+    terrain_cell: float = setting(0.5, '(0, 10]', 'terrain model cell size (m)')
 
     def __post_init__(self) -> None:
         check_section(self)
@@ -134,22 +132,18 @@ class PreprocessConfig:
     csf: CSFConfig = field(default_factory=CSFConfig)
     height: HeightConfig = field(default_factory=HeightConfig)
     crop_radius: float = setting(
-        30.0, gt=0, le=1000.0, doc='keep points within this xy radius of the sensor (m)'
+        30.0, '(0, 1000]', 'keep points within this xy radius of the sensor (m)'
     )
-    h_min: float = setting(
-        1.0, ge=-10.0, le=100.0, doc='lowest normalised height kept (m above ground)'
-    )
-    h_max: float = setting(
-        6.0, ge=-10.0, le=100.0, doc='highest normalised height kept (m above ground)'
-    )
+    h_min: float = setting(1.0, '[-10, 100]', 'lowest normalised height kept (m above ground)')
+    h_max: float = setting(6.0, '[-10, 100]', 'highest normalised height kept (m above ground)')
     min_points: int = setting(
-        100, ge=1, le=100_000_000, doc='fewer points than this after preprocessing: rejected'
+        100, '[1, 1e8]', 'fewer points than this after preprocessing: rejected'
     )
     max_extent: float = setting(
-        2000.0, gt=0, le=1e6, doc='coordinates beyond this magnitude (m): submap rejected'
+        2000.0, '(0, 1e6]', 'coordinates beyond this magnitude (m): submap rejected'
     )
     min_ground_points: int = setting(
-        10, ge=1, doc='fewer ground points than this: submap rejected'
+        10, '[1, inf)', 'fewer ground points than this: submap rejected'
     )
 
     def __post_init__(self) -> None:
@@ -163,13 +157,11 @@ class BevConfig:
 
     WHERE: ClassVar[str] = 'bev'
 
-    size: float = setting(60.0, gt=0, le=1000.0, doc='BEV image extent, centred on the sensor (m)')
-    resolution: float = setting(0.5, gt=0, le=10.0, doc='BEV cell size (m)')
-    z_min: float = setting(
-        1.0, ge=-10.0, le=100.0, doc='bottom of the lowest BEV slice (m above ground)'
-    )
-    slice_height: float = setting(1.0, gt=0, le=100.0, doc='height of one BEV slice (m)')
-    num_slices: int = setting(5, ge=1, le=64, doc='number of BEV density slices')
+    size: float = setting(60.0, '(0, 1000]', 'BEV image extent, centred on the sensor (m)')
+    resolution: float = setting(0.5, '(0, 10]', 'BEV cell size (m)')
+    z_min: float = setting(1.0, '[-10, 100]', 'bottom of the lowest BEV slice (m above ground)')
+    slice_height: float = setting(1.0, '(0, 100]', 'height of one BEV slice (m)')
+    num_slices: int = setting(5, '[1, 64]', 'number of BEV density slices')
 
     def __post_init__(self) -> None:
         check_section(self)
@@ -199,24 +191,24 @@ class ModelConfig:
     WHERE: ClassVar[str] = 'model'
 
     variant: Literal['paper', 'single', 'concat', 'maxpool', 'no_interaction'] = setting(
-        'paper', doc='network variant (paper or an ablation)'
+        'paper', '', 'network variant (paper or an ablation)'
     )
     stem: Literal['patch', 'conv'] = setting(
-        'patch', doc="token stem: DeiT's patch embedding or a small convolutional stem"
+        'patch', '', "token stem: DeiT's patch embedding or a small convolutional stem"
     )
     image_size: int = setting(
-        480, ge=16, le=4096, doc='network input size in pixels (slices are resized)'
+        480, '[16, 4096]', 'network input size in pixels (slices are resized)'
     )
-    patch_size: int = setting(16, ge=1, le=256, doc='ViT patch size in pixels')
-    embed_dim: int = setting(384, ge=8, le=4096, doc='ViT token width')
-    depth: int = setting(12, ge=1, le=64, doc='ViT layers')
-    num_heads: int = setting(6, ge=1, le=64, doc='ViT attention heads')
-    mlp_ratio: float = setting(4.0, ge=0.5, le=16.0, doc='ViT MLP width / token width')
+    patch_size: int = setting(16, '[1, 256]', 'ViT patch size in pixels')
+    embed_dim: int = setting(384, '[8, 4096]', 'ViT token width')
+    depth: int = setting(12, '[1, 64]', 'ViT layers')
+    num_heads: int = setting(6, '[1, 64]', 'ViT attention heads')
+    mlp_ratio: float = setting(4.0, '[0.5, 16]', 'ViT MLP width / token width')
     levels: tuple[int, ...] = setting(
-        (2, 7, 12), doc='ViT layers whose tokens are concatenated (1-based)'
+        (2, 7, 12), '', 'ViT layers whose tokens are concatenated (1-based)'
     )
-    output_dim: int = setting(1024, ge=1, le=16384, doc='descriptor dimension D')
-    gem_p: float = setting(3.0, ge=0.1, le=100.0, doc='GeM pooling exponent')
+    output_dim: int = setting(1024, '[1, 16384]', 'descriptor dimension D')
+    gem_p: float = setting(3.0, '[0.1, 100]', 'GeM pooling exponent')
 
     def __post_init__(self) -> None:
         self.levels = tuple(self.levels)
@@ -255,31 +247,26 @@ class DatabaseConfig:
     WHERE: ClassVar[str] = 'database'
 
     index: Literal['flat', 'hnsw', 'ivf'] = setting(
-        'flat', doc='faiss index: exact inner product (flat) or approximate (hnsw, ivf)'
+        'flat', '', 'faiss index: exact inner product (flat) or approximate (hnsw, ivf)'
     )
-    hnsw_m: int = setting(32, ge=2, le=256, doc='HNSW graph degree')
-    hnsw_ef_search: int = setting(64, ge=1, le=100_000, live=True, doc='HNSW search breadth')
-    exclude_recent_s: float = setting(
-        600.0, ge=0, le=1e9, live=True,
-        doc='only submaps older than the query by this much match (s)',
-    )  # fmt: skip
-    exclude_recent_n: int = setting(
-        0, ge=0, le=1_000_000_000, live=True,
-        doc='only submaps at least this many submaps back match',
-    )  # fmt: skip
-    top_k: int = setting(25, ge=1, le=10_000, live=True, doc='candidates retrieved per query')
-    ivf_nlist: int = setting(1024, ge=1, le=1_000_000, doc='IVF inverted lists (ivf index)')
-    ivf_nprobe: int = setting(16, ge=1, le=1_000_000, live=True, doc='IVF lists probed per query')
+    hnsw_m: int = setting(32, '[2, 256]', 'HNSW graph degree')
+    hnsw_ef_search: int = live_setting(64, '[1, 1e5]', 'HNSW search breadth')
+    exclude_recent_s: float = live_setting(
+        600.0, '[0, 1e9]', 'only submaps older than the query by this much match (s)'
+    )
+    exclude_recent_n: int = live_setting(
+        0, '[0, 1e9]', 'only submaps at least this many submaps back match'
+    )
+    top_k: int = live_setting(25, '[1, 1e4]', 'candidates retrieved per query')
+    ivf_nlist: int = setting(1024, '[1, 1e6]', 'IVF inverted lists (ivf index)')
+    ivf_nprobe: int = live_setting(16, '[1, 1e6]', 'IVF lists probed per query')
     ivf_train_size: int = setting(
-        50_000, ge=1, le=1_000_000_000,
-        doc='entries before the IVF index is trained (exact until then)',
-    )  # fmt: skip
-    search_scope: Literal['all', 'same_run', 'other_runs'] = setting(
-        'all', live=True, doc='which mapping runs a query may match'
+        50_000, '[1, 1e9]', 'entries before the IVF index is trained (exact until then)'
     )
-    threads: int = setting(
-        1, ge=0, le=1024, live=True, doc='faiss OpenMP threads (0: faiss default)'
+    search_scope: Literal['all', 'same_run', 'other_runs'] = live_setting(
+        'all', '', 'which mapping runs a query may match'
     )
+    threads: int = live_setting(1, '[0, 1024]', 'faiss OpenMP threads (0: faiss default)')
 
     def __post_init__(self) -> None:
         check_section(self)
@@ -313,25 +300,21 @@ class PolicyConfig:
 
     WHERE: ClassVar[str] = 'policy'
 
-    distance_threshold: float = setting(
-        2.0, ge=0.0, le=2.0, live=True,
-        doc='accept the top-1 below this cosine distance (1 - cos)',
-    )  # fmt: skip
-    ratio_test: float = setting(
-        0.0, ge=0.0, le=1.0, live=True,
-        doc='ratio test best / best-other-place distance (0: off)',
-    )  # fmt: skip
-    ratio_min_separation_s: float = setting(
-        30.0, ge=0.0, le=1e9, live=True,
-        doc='a "different place" for the ratio test is this far (s)',
-    )  # fmt: skip
-    min_spacing_s: float = setting(
-        0.0, ge=0.0, le=1e9, live=True, doc='minimum time between two published closures (s)'
+    distance_threshold: float = live_setting(
+        2.0, '[0, 2]', 'accept the top-1 below this cosine distance (1 - cos)'
     )
-    ratio_min_separation_m: float = setting(
-        10.0, ge=0.0, le=1e6, live=True,
-        doc='a "different place" for the ratio test is this far (m)',
-    )  # fmt: skip
+    ratio_test: float = live_setting(
+        0.0, '[0, 1]', 'ratio test best / best-other-place distance (0: off)'
+    )
+    ratio_min_separation_s: float = live_setting(
+        30.0, '[0, 1e9]', 'a "different place" for the ratio test is this far (s)'
+    )
+    min_spacing_s: float = live_setting(
+        0.0, '[0, 1e9]', 'minimum time between two published closures (s)'
+    )
+    ratio_min_separation_m: float = live_setting(
+        10.0, '[0, 1e6]', 'a "different place" for the ratio test is this far (m)'
+    )
 
     def __post_init__(self) -> None:
         check_section(self)
@@ -367,75 +350,59 @@ class VerificationConfig:
 
     WHERE: ClassVar[str] = 'verification'
 
-    enabled: bool = setting(
-        True, live=True, doc='geometric verification (BEV correlation + ICP) of candidates'
+    enabled: bool = live_setting(
+        True, '', 'geometric verification (BEV correlation + ICP) of candidates'
     )
-    candidates: int = setting(
-        3, ge=1, le=100, live=True, doc='matches verified, nearest first, until one is accepted'
+    candidates: int = live_setting(
+        3, '[1, 100]', 'matches verified, nearest first, until one is accepted'
     )
-    rerank_top_k: int = setting(
-        25, ge=0, live=True, doc='nearest matches re-ranked by band-image correlation (0: off)'
+    rerank_top_k: int = live_setting(
+        25, '[0, inf)', 'nearest matches re-ranked by band-image correlation (0: off)'
     )
-    rerank_cell: float = setting(1.0, gt=0, live=True, doc='cell size of the re-ranking (m)')
-    rerank_yaw_steps: int = setting(36, ge=4, live=True, doc='yaws tried by the re-ranking')
-    rerank_max_shift: float = setting(
-        4.0, ge=0, live=True, doc='largest shift the re-ranking searches (m)'
+    rerank_cell: float = live_setting(1.0, '(0, inf)', 'cell size of the re-ranking (m)')
+    rerank_yaw_steps: int = live_setting(36, '[4, inf)', 'yaws tried by the re-ranking')
+    rerank_max_shift: float = live_setting(
+        4.0, '[0, inf)', 'largest shift the re-ranking searches (m)'
     )
-    rerank_min_correlation: float = setting(
-        0.25, ge=0.0, le=1.0, live=True, doc='re-ranked candidates below this are not verified'
+    rerank_min_correlation: float = live_setting(
+        0.25, '[0, 1]', 're-ranked candidates below this are not verified'
     )
-    yaw_steps: int = setting(
-        72, ge=4, le=3600, live=True, doc='yaw hypotheses tried by the BEV correlation'
+    yaw_steps: int = live_setting(72, '[4, 3600]', 'yaw hypotheses tried by the BEV correlation')
+    icp_max_distance: float = live_setting(1.0, '(0, 100]', 'ICP correspondence distance (m)')
+    icp_iterations: int = live_setting(30, '[1, 1e4]', 'ICP iterations')
+    voxel_size: float = live_setting(0.3, '(0, 10]', 'voxel size of the registration clouds (m)')
+    min_fitness: float = live_setting(
+        0.3, '[0, 1]', 'reject below this ICP fitness (inlier fraction)'
     )
-    icp_max_distance: float = setting(
-        1.0, gt=0, le=100.0, live=True, doc='ICP correspondence distance (m)'
+    max_rmse: float = live_setting(0.5, '(0, 100]', 'reject above this ICP inlier RMSE (m)')
+    ground_voxel_size: float = live_setting(
+        1.0, '(0, 100]', 'voxel size of the ground points for ICP (m)'
     )
-    icp_iterations: int = setting(30, ge=1, le=10_000, live=True, doc='ICP iterations')
-    voxel_size: float = setting(
-        0.3, gt=0, le=10.0, live=True, doc='voxel size of the registration clouds (m)'
+    coarse_cell: float = live_setting(
+        1.0, '(0, 100]', 'cell size of the coarse yaw / translation search (m)'
     )
-    min_fitness: float = setting(
-        0.3, ge=0.0, le=1.0, live=True, doc='reject below this ICP fitness (inlier fraction)'
+    max_translation: float = live_setting(
+        15.0, '(0, 1000]', 'largest translation the BEV correlation searches (m)'
     )
-    max_rmse: float = setting(
-        0.5, gt=0, le=100.0, live=True, doc='reject above this ICP inlier RMSE (m)'
+    refine_candidates: int = live_setting(
+        3, '[1, 1000]', 'coarse yaw hypotheses refined at BEV resolution'
     )
-    ground_voxel_size: float = setting(
-        1.0, gt=0, le=100.0, live=True, doc='voxel size of the ground points for ICP (m)'
+    normal_radius: float = live_setting(
+        1.0, '(0, 100]', 'normal estimation radius for point-to-plane ICP (m)'
     )
-    coarse_cell: float = setting(
-        1.0, gt=0, le=100.0, live=True,
-        doc='cell size of the coarse yaw / translation search (m)',
-    )  # fmt: skip
-    max_translation: float = setting(
-        15.0, gt=0, le=1000.0, live=True,
-        doc='largest translation the BEV correlation searches (m)',
-    )  # fmt: skip
-    refine_candidates: int = setting(
-        3, ge=1, le=1000, live=True, doc='coarse yaw hypotheses refined at BEV resolution'
+    max_points: int = live_setting(20_000, '[1, 1e8]', 'at most this many points per cloud in ICP')
+    icp_source_points: int = live_setting(
+        2000, '[10, inf)', 'query points ICP aligns per iteration'
     )
-    normal_radius: float = setting(
-        1.0, gt=0, le=100.0, live=True,
-        doc='normal estimation radius for point-to-plane ICP (m)',
-    )  # fmt: skip
-    max_points: int = setting(
-        20_000, ge=1, le=100_000_000, live=True, doc='at most this many points per cloud in ICP'
+    min_points: int = live_setting(
+        50, '[1, 1e8]', 'fewer points than this: the pair cannot be verified'
     )
-    icp_source_points: int = setting(
-        2000, ge=10, live=True, doc='query points ICP aligns per iteration'
+    min_correlation: float = live_setting(0.25, '[0, 1]', 'reject below this BEV correlation')
+    fitness_distance: float = live_setting(
+        0.3, '(0, inf)', 'a query point within this of a match point fits (m)'
     )
-    min_points: int = setting(
-        50, ge=1, le=100_000_000, live=True,
-        doc='fewer points than this: the pair cannot be verified',
-    )  # fmt: skip
-    min_correlation: float = setting(
-        0.25, ge=0.0, le=1.0, live=True, doc='reject below this BEV correlation'
-    )
-    fitness_distance: float = setting(
-        0.3, gt=0, live=True, doc='a query point within this of a match point fits (m)'
-    )
-    max_offset: float = setting(
-        3.0, gt=0, live=True, doc='reject a verified horizontal offset above this (m)'
+    max_offset: float = live_setting(
+        3.0, '(0, inf)', 'reject a verified horizontal offset above this (m)'
     )
 
     def __post_init__(self) -> None:

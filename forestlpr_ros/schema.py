@@ -1,7 +1,8 @@
 """What a configuration field may hold, declared once beside the field.
 
-A field made with :func:`setting` carries its description, its bounds (``ge``/``gt`` below,
-``le`` above) and whether it may change while the node runs (``live``). The dataclasses
+A field made with :func:`setting` (or :func:`live_setting`) carries the interval it must
+lie in (``'[1, 1000]'``, ``'(0, inf)'``), its description and whether it may change while
+the node runs (``live``). The dataclasses
 check those bounds and their Literal choices in :func:`check_section`, and the ROS
 parameters (forestlpr_ros.ros.params) derive their descriptors and start-value checks from
 the same metadata, so a bound is written in one place only.
@@ -11,6 +12,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
+import re
 import typing
 from typing import Any, Literal
 
@@ -23,28 +26,49 @@ def require(condition: bool, message: str) -> None:
         raise BadConfig(message)
 
 
+_INTERVAL = re.compile(r'^([\[(])\s*([^,\s]+)\s*,\s*([^,\s\])]+)\s*([\])])$')
+
+
+def interval(text: str) -> dict[str, float]:
+    """``'[1, 1000]'``, ``'(0, 10]'``, ``'[0, inf)'`` -> ``{'ge': 1, 'le': 1000}`` etc.
+    (``''``: unbounded); a bracket includes its bound, a parenthesis excludes it."""
+    if not text:
+        return {}
+    match = _INTERVAL.match(text)
+    if match is None:
+        raise ValueError(f'not an interval: {text!r}')
+    opening, low, high, closing = match.groups()
+    out = {}
+    if float(low) != -math.inf:
+        out['ge' if opening == '[' else 'gt'] = float(low)
+    if float(high) != math.inf:
+        out['le' if closing == ']' else 'lt'] = float(high)
+    return out
+
+
 def setting(
     default: Any = dataclasses.MISSING,
+    allowed: str = '',
+    doc: str = '',
     *,
-    doc: str,
     factory: Any = dataclasses.MISSING,
-    ge: float | None = None,
-    gt: float | None = None,
-    le: float | None = None,
     live: bool = False,
 ) -> Any:
-    """A dataclass field with its description, inclusive (``ge``, ``le``) or exclusive
-    (``gt``) bounds and whether the running node accepts changes to it (``live``)."""
-    metadata = {'doc': doc, 'ge': ge, 'gt': gt, 'le': le, 'live': live}
+    """A dataclass field with the interval it must lie in (``allowed``, see
+    :func:`interval`), its description and whether the running node accepts changes to it."""
+    metadata = {'doc': doc, 'live': live, **interval(allowed)}
     return dataclasses.field(default=default, default_factory=factory, metadata=metadata)
+
+
+def live_setting(default: Any, allowed: str = '', doc: str = '') -> Any:
+    """A :func:`setting` the running node may change (``ros2 param set``)."""
+    return setting(default, allowed, doc, live=True)
 
 
 def bounds(metadata: Any) -> tuple[float | None, float | None]:
     """(lowest, highest) a field allows (either None when unbounded on that side)."""
-    low = metadata.get('ge')
-    if low is None:
-        low = metadata.get('gt')
-    return low, metadata.get('le')
+    low = metadata.get('ge', metadata.get('gt'))
+    return low, metadata.get('le', metadata.get('lt'))
 
 
 def check_bounds(name: str, value: Any, metadata: Any) -> None:
@@ -52,17 +76,17 @@ def check_bounds(name: str, value: Any, metadata: Any) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         return
     low, high = bounds(metadata)
-    exclusive = metadata.get('gt') is not None and metadata.get('ge') is None
-    below = low is not None and (value <= low if exclusive else value < low)
-    above = high is not None and value > high
+    low_open, high_open = 'gt' in metadata, 'lt' in metadata
+    below = low is not None and (value <= low if low_open else value < low)
+    above = high is not None and (value >= high if high_open else value > high)
     if not (below or above):
         return
     if low is not None and high is not None:
-        opening = '(' if exclusive else '['
-        raise BadConfig(f'{name} must be in {opening}{low:g}, {high:g}], got {value!r}')
+        text = f'{"(" if low_open else "["}{low:g}, {high:g}{")" if high_open else "]"}'
+        raise BadConfig(f'{name} must be in {text}, got {value!r}')
     if low is not None:
-        raise BadConfig(f'{name} must be {">" if exclusive else ">="} {low:g}, got {value!r}')
-    raise BadConfig(f'{name} must be <= {high:g}, got {value!r}')
+        raise BadConfig(f'{name} must be {">" if low_open else ">="} {low:g}, got {value!r}')
+    raise BadConfig(f'{name} must be {"<" if high_open else "<="} {high:g}, got {value!r}')
 
 
 def choices_text(choices: tuple[Any, ...]) -> str:
