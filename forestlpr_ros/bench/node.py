@@ -41,9 +41,9 @@ from typing import Any
 import numpy as np
 
 from forestlpr_ros.bench.machine import cpu_model
+from forestlpr_ros.io.stamps import NS_PER_S
 
 DEFAULT_DOMAIN_ID = 68
-NS_PER_S = 1_000_000_000
 BASE_STAMP_NS = 1_700_000_000 * NS_PER_S
 STAMP_STEP_NS = 10 * NS_PER_S
 

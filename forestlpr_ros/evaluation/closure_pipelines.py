@@ -42,6 +42,7 @@ from forestlpr_ros.evaluation.mapclosures_peer import (
     inliers_to_distance,
 )
 from forestlpr_ros.io.dataset import Sequence, sequence_identity
+from forestlpr_ros.io.stamps import NS_PER_S
 from forestlpr_ros.loop_closure.detector import LoopClosureDetector, PreparedSubmap
 from forestlpr_ros.loop_closure.types import LoopClosure
 from forestlpr_ros.loop_closure.verification import SubmapGeometry
@@ -51,7 +52,6 @@ logger = logging.getLogger(__name__)
 CLOSURE_METHODS = ('forestlpr', 'scancontext', 'mapclosures')
 #: SC-LIO-SAM's Scan Context acceptance distance (20 x 60 contexts).
 SC_DISTANCE_THRESHOLD = 0.2
-NS_PER_S = 1_000_000_000
 
 
 @dataclass

@@ -20,8 +20,8 @@ import numpy as np
 
 from forestlpr_ros.errors import BadDataset
 from forestlpr_ros.evaluation import metrics
+from forestlpr_ros.io.stamps import NS_PER_S
 
-NS_PER_S = 1_000_000_000
 REVISIT_THRESHOLD_M = metrics.REVISIT_THRESHOLD_M
 
 

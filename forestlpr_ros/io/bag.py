@@ -33,8 +33,8 @@ import numpy as np
 from forestlpr_ros.errors import BadDataset, BadPointCloud
 from forestlpr_ros.io.pointcloud2 import cloud_to_xyz, xyz_to_cloud_fields
 from forestlpr_ros.io.poses import pose_from_xyz_quat, pose_to_xyz_quat
+from forestlpr_ros.io.stamps import NS_PER_S, join_ns, nearest_index, split_ns
 
-NS_PER_SECOND = 1_000_000_000
 POINTCLOUD2 = 'sensor_msgs/msg/PointCloud2'
 ODOMETRY = 'nav_msgs/msg/Odometry'
 POSE_STAMPED = 'geometry_msgs/msg/PoseStamped'
@@ -69,7 +69,7 @@ def typestore():
 def _time(stamp_ns: int):
     if stamp_ns < 0:
         raise BadDataset(f'stamp {stamp_ns!r} ns is negative; bag stamps start at 0')
-    seconds, nanoseconds = divmod(int(stamp_ns), NS_PER_SECOND)
+    seconds, nanoseconds = split_ns(stamp_ns)
     return typestore().types['builtin_interfaces/msg/Time'](sec=seconds, nanosec=nanoseconds)
 
 
@@ -229,7 +229,7 @@ def bag_topics(path: str | os.PathLike) -> dict[str, BagTopic]:
 def _stamp_ns(message: object, bag_time_ns: int) -> int:
     """Header stamp in ns; the bag time when the header stamp is zero (unset)."""
     stamp = message.header.stamp
-    stamp_ns = int(stamp.sec) * NS_PER_SECOND + int(stamp.nanosec)
+    stamp_ns = join_ns(stamp.sec, stamp.nanosec)
     return stamp_ns if stamp_ns else int(bag_time_ns)
 
 
@@ -264,19 +264,6 @@ def _read_poses(reader, topic: str, msgtype: str, path: Path) -> tuple[np.ndarra
     return np.asarray(stamps, dtype=np.int64)[order], poses[order]
 
 
-def _nearest_pose(
-    stamps: np.ndarray, poses: np.ndarray, stamp_ns: int, tolerance_ns: int
-) -> np.ndarray | None:
-    if not stamps.shape[0]:
-        return None
-    index = int(np.searchsorted(stamps, stamp_ns))
-    candidates = [i for i in (index - 1, index) if 0 <= i < stamps.shape[0]]
-    best = min(candidates, key=lambda i: abs(int(stamps[i]) - stamp_ns))
-    if abs(int(stamps[best]) - stamp_ns) > tolerance_ns:
-        return None
-    return poses[best].copy()
-
-
 def read_bag_submaps(
     path: str | os.PathLike,
     topic: str = '/submap',
@@ -294,7 +281,7 @@ def read_bag_submaps(
     decoded raises BadDataset naming its stamp.
     """
     path = Path(path)
-    tolerance_ns = int(round(pose_tolerance_s * NS_PER_SECOND))
+    tolerance_ns = int(round(pose_tolerance_s * NS_PER_S))
     with _open_reader(path) as reader:
         topics = reader.topics
         if topic not in topics:
@@ -332,5 +319,6 @@ def _iterate_submaps(
                 raise BadDataset(
                     f'bag {str(path)!r}: {topic!r} cloud at {stamp_ns} ns is bad: {err}'
                 ) from err
-            pose = _nearest_pose(pose_stamps, poses, stamp_ns, tolerance_ns)
+            nearest = nearest_index(pose_stamps, stamp_ns, tolerance_ns)
+            pose = None if nearest is None else poses[nearest].copy()
             yield BagSubmap(stamp_ns, points, pose)

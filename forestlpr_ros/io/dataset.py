@@ -32,7 +32,8 @@ from forestlpr_ros.errors import BadDataset
 from forestlpr_ros.io.bag import BagSubmap
 from forestlpr_ros.io.kitti_bin import read_bin_xyz
 from forestlpr_ros.io.pcd import read_pcd_xyz
-from forestlpr_ros.io.poses import NS_PER_SECOND, parse_stamps_ns, read_poses_csv
+from forestlpr_ros.io.poses import parse_stamps_ns, read_poses_csv
+from forestlpr_ros.io.stamps import NS_PER_S, nearest_index
 
 logger = logging.getLogger(__name__)
 
@@ -199,20 +200,15 @@ def load_sequence(info: SequenceInfo, *, tolerance_s: float = DEFAULT_TOLERANCE_
         else:
             stamped.append((stamp, path))
     stamped.sort()
-    tolerance_ns = int(round(tolerance_s * NS_PER_SECOND))
+    tolerance_ns = int(round(tolerance_s * NS_PER_S))
     stamps, matched, paths = [], [], []
     unmatched = repeated = 0
     for stamp, path in stamped:
         if stamps and stamp == stamps[-1]:
             repeated += 1
             continue
-        index = int(np.searchsorted(pose_stamps, stamp))
-        neighbours = [i for i in (index - 1, index) if 0 <= i < pose_stamps.shape[0]]
-        if not neighbours:
-            unmatched += 1
-            continue
-        best = min(neighbours, key=lambda i: abs(int(pose_stamps[i]) - stamp))
-        if abs(int(pose_stamps[best]) - stamp) > tolerance_ns:
+        best = nearest_index(pose_stamps, stamp, tolerance_ns)
+        if best is None:
             unmatched += 1
             continue
         stamps.append(stamp)

@@ -29,8 +29,8 @@ import numpy as np
 
 from forestlpr_ros.errors import BadDataset
 from forestlpr_ros.io.atomic import atomic_write_text
+from forestlpr_ros.io.stamps import NS_PER_S
 
-NS_PER_SECOND = 1_000_000_000
 # Plain-integer stamps at or above this are nanoseconds; below it, seconds.
 NS_DETECTION_THRESHOLD = 10**11
 TIME_COLUMN_NAMES = ('time', 'timestamp', 'stamp', 't')
@@ -57,7 +57,7 @@ def seconds_text_to_ns(token: str) -> int:
         raise ValueError(f'stamp {token!r} is not a number') from None
     if not value.is_finite():
         raise ValueError(f'stamp {token!r} is not finite')
-    return int((value * NS_PER_SECOND).to_integral_value(rounding=ROUND_HALF_EVEN))
+    return int((value * NS_PER_S).to_integral_value(rounding=ROUND_HALF_EVEN))
 
 
 def parse_stamps_ns(tokens: list[str] | tuple[str, ...]) -> np.ndarray:
@@ -67,7 +67,7 @@ def parse_stamps_ns(tokens: list[str] | tuple[str, ...]) -> np.ndarray:
         values = [int(token) for token in tokens]
         if values and max(abs(value) for value in values) >= NS_DETECTION_THRESHOLD:
             return np.array(values, dtype=np.int64)
-        return np.array(values, dtype=np.int64) * NS_PER_SECOND
+        return np.array(values, dtype=np.int64) * NS_PER_S
     return np.array([seconds_text_to_ns(token) for token in tokens], dtype=np.int64)
 
 
@@ -75,7 +75,7 @@ def format_stamp_seconds(stamp_ns: int) -> str:
     """int ns -> decimal seconds text with nine fractional digits (exact, no float)."""
     stamp_ns = int(stamp_ns)
     sign = '-' if stamp_ns < 0 else ''
-    seconds, nanoseconds = divmod(abs(stamp_ns), NS_PER_SECOND)
+    seconds, nanoseconds = divmod(abs(stamp_ns), NS_PER_S)
     return f'{sign}{seconds}.{nanoseconds:09d}'
 
 

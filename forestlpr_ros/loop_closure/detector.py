@@ -401,36 +401,25 @@ def _closure(
     query_id: int,
     stamp_ns: int,
     run_id: int,
-    match: Any,
+    match: Match,
     verification: VerificationResult | None,
 ) -> LoopClosure:
-    runs = {'query_run_id': int(run_id), 'match_run_id': int(match.run_id)}
-    if verification is None:
-        return LoopClosure(
-            query_id=query_id,
-            match_id=match.id,
-            query_stamp_ns=stamp_ns,
-            match_stamp_ns=match.stamp_ns,
-            distance=match.distance,
-            verified=False,
-            fitness=0.0,
-            rmse=float('inf'),
-            transform=np.eye(4),
-            covariance=np.eye(6) * 1e6,
-            yaw_rad=0.0,
-            **runs,
-        )
+    """The record of a published match; unverified (the record's defaults) without a
+    verification."""
+    registration: dict[str, Any] = {}
+    if verification is not None:
+        registration = {
+            name: getattr(verification, name)
+            for name in ('fitness', 'rmse', 'transform', 'covariance', 'yaw_rad')
+        }
     return LoopClosure(
         query_id=query_id,
         match_id=match.id,
         query_stamp_ns=stamp_ns,
         match_stamp_ns=match.stamp_ns,
         distance=match.distance,
-        verified=True,
-        fitness=verification.fitness,
-        rmse=verification.rmse,
-        transform=verification.transform,
-        covariance=verification.covariance,
-        yaw_rad=verification.yaw_rad,
-        **runs,
+        verified=verification is not None,
+        query_run_id=int(run_id),
+        match_run_id=int(match.run_id),
+        **registration,
     )

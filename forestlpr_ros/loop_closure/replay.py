@@ -20,27 +20,9 @@ from typing import Any
 import numpy as np
 
 from forestlpr_ros.errors import ForestLPRError
+from forestlpr_ros.loop_closure.types import CSV_COLUMNS, LoopClosure
 
 LOGGER = logging.getLogger(__name__)
-
-CSV_COLUMNS = (
-    'query_stamp_ns',
-    'match_stamp_ns',
-    'query_id',
-    'match_id',
-    'distance',
-    'verified',
-    'fitness',
-    'rmse',
-    'yaw_rad',
-    'x',
-    'y',
-    'z',
-    'qx',
-    'qy',
-    'qz',
-    'qw',
-)
 
 
 @dataclass
@@ -126,33 +108,7 @@ def replay_bag(
 # outputs
 
 
-def closure_row(closure: Any) -> dict[str, Any]:
-    """One CSV row: stamps (int ns), ids, distance, verification, T_match_query."""
-    from scipy.spatial.transform import Rotation
-
-    transform = np.asarray(closure.transform, np.float64).reshape(4, 4)
-    qx, qy, qz, qw = Rotation.from_matrix(transform[:3, :3]).as_quat()
-    return {
-        'query_stamp_ns': int(closure.query_stamp_ns),
-        'match_stamp_ns': int(closure.match_stamp_ns),
-        'query_id': int(closure.query_id),
-        'match_id': int(closure.match_id),
-        'distance': f'{float(closure.distance):.6f}',
-        'verified': int(bool(closure.verified)),
-        'fitness': f'{float(closure.fitness):.6f}',
-        'rmse': f'{float(closure.rmse):.6f}',
-        'yaw_rad': f'{float(closure.yaw_rad):.6f}',
-        'x': f'{transform[0, 3]:.6f}',
-        'y': f'{transform[1, 3]:.6f}',
-        'z': f'{transform[2, 3]:.6f}',
-        'qx': f'{qx:.9f}',
-        'qy': f'{qy:.9f}',
-        'qz': f'{qz:.9f}',
-        'qw': f'{qw:.9f}',
-    }
-
-
-def write_closures_csv(path: str | Path, closures: Sequence[Any]) -> Path:
+def write_closures_csv(path: str | Path, closures: Sequence[LoopClosure]) -> Path:
     """Write closures as CSV (columns ``CSV_COLUMNS``), atomically."""
     import io
 
@@ -162,7 +118,7 @@ def write_closures_csv(path: str | Path, closures: Sequence[Any]) -> Path:
     writer = csv.DictWriter(buffer, fieldnames=list(CSV_COLUMNS), lineterminator='\n')
     writer.writeheader()
     for closure in closures:
-        writer.writerow(closure_row(closure))
+        writer.writerow(closure.csv_row())
     path = Path(path)
     if path.parent != Path(''):
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -174,3 +130,9 @@ def read_closures_csv(path: str | Path) -> list[dict[str, str]]:
     """The rows of a closures CSV as dicts of strings (for tools and tests)."""
     with open(path, newline='') as handle:
         return list(csv.DictReader(handle))
+
+
+def read_closures(path: str | Path) -> list[LoopClosure]:
+    """A closures CSV back as records (:meth:`LoopClosure.from_row`; the CSV has no
+    covariance, NaN then, and no sessions, None)."""
+    return [LoopClosure.from_row(row) for row in read_closures_csv(path)]

@@ -63,7 +63,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping, Sequence
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -73,78 +73,18 @@ from std_msgs.msg import ColorRGBA, Float64MultiArray, MultiArrayDimension
 from visualization_msgs.msg import Marker, MarkerArray
 
 from forestlpr_ros.errors import ForestLPRError
+from forestlpr_ros.io.stamps import ns_to_s
+from forestlpr_ros.loop_closure.types import ROW_FIELDS, LoopClosure
+from forestlpr_ros.ros.pointcloud2 import ns_to_time as ns_to_time
+from forestlpr_ros.ros.pointcloud2 import time_to_ns as time_to_ns
 
 LAYOUT_NAME = 'forestlpr_loop_closure_v2'
 LAYOUT_NAME_V1 = 'forestlpr_loop_closure_v1'
 
-LOOP_CLOSURE_FIELDS: tuple[str, ...] = (
-    'query_id',
-    'match_id',
-    'query_stamp_sec',
-    'query_stamp_nanosec',
-    'match_stamp_sec',
-    'match_stamp_nanosec',
-    'distance',
-    'verified',
-    'fitness',
-    'rmse',
-    'yaw_rad',
-    'x',
-    'y',
-    'z',
-    'qx',
-    'qy',
-    'qz',
-    'qw',
-    *(f'cov_{row}{col}' for row in range(6) for col in range(6)),
-    'query_session',
-    'match_session',
-)
+#: The columns of a row: the record's own (forestlpr_ros.loop_closure.types.ROW_FIELDS).
+LOOP_CLOSURE_FIELDS: tuple[str, ...] = ROW_FIELDS
 ROW_SIZE = len(LOOP_CLOSURE_FIELDS)  # 56
 ROW_SIZE_V1 = 54
-
-NS_PER_S = 1_000_000_000
-
-
-class DecodedLoopClosure(NamedTuple):
-    """One row of a ``loop_closures`` message, back in the core's units."""
-
-    query_id: int
-    match_id: int
-    query_stamp_ns: int
-    match_stamp_ns: int
-    distance: float
-    verified: bool
-    fitness: float
-    rmse: float
-    yaw_rad: float
-    transform: np.ndarray  # (4, 4) float64, T_match_query
-    covariance: np.ndarray  # (6, 6) float64
-    query_session: int | None = None  # None: a version 1 record
-    match_session: int | None = None
-
-
-# ---------------------------------------------------------------------------------------------
-# time
-
-
-def ns_to_time(stamp_ns: int) -> Time:
-    """int nanoseconds -> builtin_interfaces/Time (exact)."""
-    stamp_ns = int(stamp_ns)
-    if stamp_ns < 0:
-        raise ValueError(f'stamp must be >= 0 ns, got {stamp_ns!r}')
-    return Time(sec=stamp_ns // NS_PER_S, nanosec=stamp_ns % NS_PER_S)
-
-
-def time_to_ns(stamp: Any) -> int:
-    """builtin_interfaces/Time (anything with .sec and .nanosec) -> int nanoseconds."""
-    return int(stamp.sec) * NS_PER_S + int(stamp.nanosec)
-
-
-def ns_to_s(stamp_ns: int) -> float:
-    """int nanoseconds -> float seconds as LIO-SAM reads header stamps (sec + nsec * 1e-9)."""
-    stamp_ns = int(stamp_ns)
-    return stamp_ns // NS_PER_S + (stamp_ns % NS_PER_S) * 1e-9
 
 
 # ---------------------------------------------------------------------------------------------
@@ -165,42 +105,11 @@ def lio_sam_message(closure: Any) -> Float64MultiArray:
     return Float64MultiArray(data=[ns_to_s(newer), ns_to_s(older)])
 
 
-def _closure_row(closure: Any) -> list[float]:
-    transform = np.asarray(closure.transform, dtype=np.float64).reshape(4, 4)
-    covariance = np.asarray(closure.covariance, dtype=np.float64).reshape(6, 6)
-    from scipy.spatial.transform import Rotation  # here: scipy costs lpr_node's checks 0.4 s
-
-    quat = Rotation.from_matrix(transform[:3, :3]).as_quat()  # x, y, z, w
-    if quat[3] < 0:  # one canonical sign
-        quat = -quat
-    query_ns, match_ns = int(closure.query_stamp_ns), int(closure.match_stamp_ns)
-    fitness = closure.fitness if closure.fitness is not None else math.nan
-    rmse = closure.rmse if closure.rmse is not None else math.nan
-    return [
-        float(closure.query_id),
-        float(closure.match_id),
-        float(query_ns // NS_PER_S),
-        float(query_ns % NS_PER_S),
-        float(match_ns // NS_PER_S),
-        float(match_ns % NS_PER_S),
-        float(closure.distance),
-        1.0 if closure.verified else 0.0,
-        float(fitness),
-        float(rmse),
-        float(closure.yaw_rad),
-        *(float(v) for v in transform[:3, 3]),
-        *(float(v) for v in quat),
-        *(float(v) for v in covariance.reshape(-1)),
-        float(closure.query_run_id),
-        float(closure.match_run_id),
-    ]
-
-
-def loop_closures_message(closures: Sequence[Any]) -> Float64MultiArray:
+def loop_closures_message(closures: Sequence[LoopClosure]) -> Float64MultiArray:
     """The rich ``loop_closures`` record: one row of ``ROW_SIZE`` float64 per closure."""
     data: list[float] = []
     for closure in closures:
-        data.extend(_closure_row(closure))
+        data.extend(closure.to_row().values())
     msg = Float64MultiArray()
     msg.layout.dim = [
         MultiArrayDimension(label='closure', size=len(closures), stride=len(closures) * ROW_SIZE),
@@ -211,9 +120,9 @@ def loop_closures_message(closures: Sequence[Any]) -> Float64MultiArray:
     return msg
 
 
-def decode_loop_closures(msg: Any) -> list[DecodedLoopClosure]:
-    """A ``loop_closures`` message (version 2 or 1) -> its rows; a foreign layout raises
-    ForestLPRError."""
+def decode_loop_closures(msg: Any) -> list[LoopClosure]:
+    """A ``loop_closures`` message (version 2 or 1; sessions None for version 1) -> its
+    records; a foreign layout raises ForestLPRError."""
     dims = list(msg.layout.dim)
     sizes = {LAYOUT_NAME: ROW_SIZE, LAYOUT_NAME_V1: ROW_SIZE_V1}
     if len(dims) != 2 or sizes.get(dims[1].label) != dims[1].size:
@@ -226,32 +135,8 @@ def decode_loop_closures(msg: Any) -> list[DecodedLoopClosure]:
         raise ForestLPRError(
             f'{dims[1].label}: {data.size!r} values for {rows!r} rows of {row_size}'
         )
-    from scipy.spatial.transform import Rotation
-
-    out = []
-    for row in data.reshape(rows, row_size):
-        sessions = (int(row[54]), int(row[55])) if row_size == ROW_SIZE else (None, None)
-        transform = np.eye(4)
-        transform[:3, :3] = Rotation.from_quat(row[14:18]).as_matrix()
-        transform[:3, 3] = row[11:14]
-        out.append(
-            DecodedLoopClosure(
-                query_id=int(row[0]),
-                match_id=int(row[1]),
-                query_stamp_ns=int(row[2]) * NS_PER_S + int(row[3]),
-                match_stamp_ns=int(row[4]) * NS_PER_S + int(row[5]),
-                distance=float(row[6]),
-                verified=bool(row[7] >= 0.5),
-                fitness=float(row[8]),
-                rmse=float(row[9]),
-                yaw_rad=float(row[10]),
-                transform=transform,
-                covariance=row[18:54].reshape(6, 6).copy(),
-                query_session=sessions[0],
-                match_session=sessions[1],
-            )
-        )
-    return out
+    names = LOOP_CLOSURE_FIELDS[:row_size]
+    return [LoopClosure.from_row(dict(zip(names, row))) for row in data.reshape(rows, row_size)]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -267,6 +152,14 @@ def _point(xyz: Iterable[float]) -> Point:
     return Point(x=x, y=y, z=z)
 
 
+def _marker(frame_id: str, stamp: Time, namespace: str, kind: int, color: ColorRGBA) -> Marker:
+    marker = Marker(ns=namespace, id=0, type=kind, action=Marker.ADD, color=color)
+    marker.header.frame_id = frame_id
+    marker.header.stamp = stamp
+    marker.pose.orientation.w = 1.0
+    return marker
+
+
 def markers_message(
     pairs: Sequence[tuple[np.ndarray, np.ndarray, bool]],
     submap_positions: Sequence[np.ndarray],
@@ -280,31 +173,15 @@ def markers_message(
     pairs: (query position (3,), match position (3,), verified) in the world frame, metres.
     submap_positions: world positions (3,) of the submaps seen, metres.
     """
-    lines = Marker()
-    lines.header.frame_id = frame_id
-    lines.header.stamp = stamp
-    lines.ns = 'loop_closures'
-    lines.id = 0
-    lines.type = Marker.LINE_LIST
-    lines.action = Marker.ADD
-    lines.pose.orientation.w = 1.0
+    lines = _marker(frame_id, stamp, 'loop_closures', Marker.LINE_LIST, VERIFIED_COLOR)
     lines.scale.x = float(line_width)
-    lines.color = VERIFIED_COLOR
     for query, match, verified in pairs:
         color = VERIFIED_COLOR if verified else UNVERIFIED_COLOR
         lines.points.extend([_point(query), _point(match)])
         lines.colors.extend([color, color])
 
-    submaps = Marker()
-    submaps.header.frame_id = frame_id
-    submaps.header.stamp = stamp
-    submaps.ns = 'submaps'
-    submaps.id = 0
-    submaps.type = Marker.SPHERE_LIST
-    submaps.action = Marker.ADD
-    submaps.pose.orientation.w = 1.0
+    submaps = _marker(frame_id, stamp, 'submaps', Marker.SPHERE_LIST, SUBMAP_COLOR)
     submaps.scale.x = submaps.scale.y = submaps.scale.z = 2.0 * float(line_width)
-    submaps.color = SUBMAP_COLOR
     submaps.points = [_point(p) for p in submap_positions]
     return MarkerArray(markers=[lines, submaps])
 

@@ -27,10 +27,10 @@ from pathlib import Path
 from typing import Any
 
 from forestlpr_ros.errors import BadConfig, BadDataset
+from forestlpr_ros.io.stamps import NS_PER_S
 from forestlpr_ros.ros import qos
 
 LOGGER = logging.getLogger(__name__)
-NS_PER_S = 1_000_000_000
 
 
 @dataclass

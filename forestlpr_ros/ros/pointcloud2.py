@@ -17,8 +17,7 @@ from forestlpr_ros.io.pointcloud2 import (
     cloud_to_xyz,
     xyz_to_cloud_fields,
 )
-
-NS_PER_SECOND = 1_000_000_000
+from forestlpr_ros.io.stamps import join_ns, split_ns
 
 
 def ns_to_time(stamp_ns: int) -> Time:
@@ -26,13 +25,13 @@ def ns_to_time(stamp_ns: int) -> Time:
     stamp_ns = int(stamp_ns)
     if stamp_ns < 0:
         raise ValueError(f'stamp {stamp_ns!r} ns is negative; ROS time starts at 0')
-    seconds, nanoseconds = divmod(stamp_ns, NS_PER_SECOND)
+    seconds, nanoseconds = split_ns(stamp_ns)
     return Time(sec=seconds, nanosec=nanoseconds)
 
 
 def time_to_ns(stamp: Time) -> int:
     """builtin_interfaces/Time (or anything with sec, nanosec) -> int ns."""
-    return int(stamp.sec) * NS_PER_SECOND + int(stamp.nanosec)
+    return join_ns(stamp.sec, stamp.nanosec)
 
 
 def layout_to_msg(

@@ -23,8 +23,6 @@ from typing import Any
 
 from forestlpr_ros.errors import BadConfig
 
-NS_PER_S = 1_000_000_000
-
 
 def fastdds_profile() -> Path | None:
     """The package's Fast DDS profile: the source tree's config/, else the installed share/."""
