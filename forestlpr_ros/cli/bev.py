@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from forestlpr_ros.cli.common import add_config_options, config_from_args
+from forestlpr_ros.cli.common import add_command, add_config_options, config_from_args
 
 EPILOG = """examples:
   forestlpr bev submap.pcd --out slices.png
@@ -14,16 +14,16 @@ EPILOG = """examples:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
+    parser = add_command(
+        subparsers,
         'bev',
-        help="write a point cloud's BEV density slices as a picture (and .npy)",
-        description=(
+        "write a point cloud's BEV density slices as a picture (and .npy)",
+        (
             'Preprocess one point cloud (.pcd or float32 .bin in the sensor frame: denoise, '
             'CSF ground, height above ground, 1-6 m band) and write its BEV density slices '
             'side by side as a PNG (forward +x up, left +y on the left).'
         ),
-        epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        EPILOG,
     )
     parser.add_argument('cloud', metavar='CLOUD', help='point cloud file (.pcd or .bin)')
     parser.add_argument('--out', required=True, metavar='PNG', help='picture to write')
@@ -58,16 +58,16 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from forestlpr_ros.bev import bev_counts, density_images
+    from forestlpr_ros.bev import bev_counts
     from forestlpr_ros.bev.plot import save_slices_png, slice_labels
+    from forestlpr_ros.frontend import Frontend
     from forestlpr_ros.io.atomic import atomic_write_bytes
-    from forestlpr_ros.preprocessing import Preprocessor
 
     config = config_from_args(args)
     points = read_cloud(args.cloud)
-    result = Preprocessor(config.preprocess).run(points)
+    seen = Frontend(config).run(points)
+    result, slices = seen.result, seen.slices
     counts = bev_counts(result.points, config.bev)
-    slices = density_images(counts)
     title = (
         f'{Path(args.cloud).name}: {len(points)} points, {len(result.ground)} ground, '
         f'{len(result.points)} in the band'

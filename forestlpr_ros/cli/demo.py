@@ -27,26 +27,27 @@ import time
 from pathlib import Path
 from typing import Any
 
+from forestlpr_ros.cli.common import add_command
+from forestlpr_ros.io.stamps import NS_PER_S
+
 EPILOG = """examples:
   forestlpr demo --out results/demo
   forestlpr demo --out /tmp/demo --submaps 45 --preset karawatha --rate 8
   forestlpr demo --out results/demo --bev-only      (one submap's BEV slices, no ROS)
 """
 
-NS_PER_S = 1_000_000_000
-
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
+    parser = add_command(
+        subparsers,
         'demo',
-        help='simulate a forest, run lpr_node on it over DDS, score and plot the closures',
-        description=(
+        'simulate a forest, run lpr_node on it over DDS, score and plot the closures',
+        (
             'Simulate a small forest sequence with revisits, start lpr_node with the shipped '
             'weights as a real process, play the bag into it over DDS, print each loop '
             'closure as it arrives, and end with a summary against ground truth and a plot.'
         ),
-        epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        EPILOG,
     )
     parser.add_argument('--out', default='results/demo', metavar='DIR', help='output folder')
     parser.add_argument('--preset', default='anymal', help='simulator preset (default anymal)')
@@ -97,16 +98,15 @@ def write_bev_picture(
     out: Path, points: Any, config: Any, *, title: str, save_config_too: bool = False
 ) -> Path:
     """Preprocess ``points`` with ``config`` and write ``out/bev_slices.png``."""
-    from forestlpr_ros.bev import bev_slices
     from forestlpr_ros.bev.plot import save_slices_png
     from forestlpr_ros.config import save_config
-    from forestlpr_ros.preprocessing import Preprocessor
+    from forestlpr_ros.frontend import Frontend
 
     out.mkdir(parents=True, exist_ok=True)
     if save_config_too:
         save_config(config, out / 'config.yaml')
-    result = Preprocessor(config.preprocess).run(points)
-    slices = bev_slices(result.points, config.bev)
+    seen = Frontend(config).run(points)
+    result, slices = seen.result, seen.slices
     path = out / 'bev_slices.png'
     title = (
         f'{title}: {len(points)} points, {len(result.ground)} ground, '

@@ -95,13 +95,11 @@ def submap_slices(points: np.ndarray, config=None) -> tuple[np.ndarray, object]:
 
     Returns (slices (S, G, G) float32, the BevConfig used).
     """
-    from forestlpr_ros.bev.density import bev_slices
     from forestlpr_ros.config import ForestLPRConfig
-    from forestlpr_ros.preprocessing.pipeline import Preprocessor
+    from forestlpr_ros.frontend import Frontend
 
     config = config or ForestLPRConfig()
-    result = Preprocessor(config.preprocess).run(points)
-    return bev_slices(result.points, config.bev), config.bev
+    return Frontend(config).slices(points), config.bev
 
 
 def plot_dataset(

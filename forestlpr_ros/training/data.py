@@ -107,10 +107,10 @@ _WORKER: dict[str, Any] = {}
 
 
 def _worker_init(config: ForestLPRConfig, voxel_size: float) -> None:
-    from forestlpr_ros.preprocessing import Preprocessor
+    from forestlpr_ros.frontend import Frontend
 
     torch.set_num_threads(1)
-    _WORKER['preprocessor'] = Preprocessor(config.preprocess)
+    _WORKER['frontend'] = Frontend(config)
     _WORKER['config'] = config
     _WORKER['voxel_size'] = voxel_size
 
@@ -139,13 +139,12 @@ def _process_submap(task: tuple[int, np.ndarray]) -> tuple[int, np.ndarray, np.n
         points, pose, _WORKER['voxel_size'], crop_radius=config.preprocess.crop_radius
     )
     try:
-        result = _WORKER['preprocessor'].run(points)
-        slices = bev_slices(result.points, config.bev)
-        band = bev_slices(result.points, band_bev_config(config.bev))
+        seen = _WORKER['frontend'].run(points)
+        band = bev_slices(seen.result.points, band_bev_config(config.bev))
     except ForestLPRError as err:
         logger.warning('submap %d of %s skipped: %s', index, sequence.name, err)
         return index, np.zeros((count + 1, grid, grid), np.uint8), keys, False
-    stacked = encode_bev(np.concatenate([slices, band], axis=0))
+    stacked = encode_bev(np.concatenate([seen.slices, band], axis=0))
     return index, stacked, keys, True
 
 

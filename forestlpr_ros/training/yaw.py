@@ -40,17 +40,16 @@ def yaw_invariance(
     """
     import torch
 
-    from forestlpr_ros.bev import bev_slices
+    from forestlpr_ros.frontend import Frontend
     from forestlpr_ros.model.checkpoint import default_checkpoint_path, load_checkpoint
-    from forestlpr_ros.preprocessing import Preprocessor
 
     loaded = load_checkpoint(checkpoint or default_checkpoint_path())
     model, config = loaded.model.eval(), loaded.config
-    preprocessor = Preprocessor(config.preprocess)
+    frontend = Frontend(config)
 
     @torch.inference_mode()
     def describe(points: np.ndarray) -> np.ndarray:
-        slices = bev_slices(preprocessor.run(points).points, config.bev)
+        slices = frontend.slices(points)
         return model(torch.from_numpy(np.asarray(slices, np.float32))[None])[0].numpy()
 
     cosines = np.zeros((len(clouds), angles.size))
