@@ -276,6 +276,7 @@ def evaluate_intra(
     threshold_m: float = REVISIT_THRESHOLD_M,
     thresholds: np.ndarray | None = None,
     reference_window: bool = False,
+    nearest_m: np.ndarray | None = None,
 ) -> IntraMetrics:
     """Score a method's top-1 answers on one sequence under the intra-sequence protocol.
 
@@ -283,6 +284,8 @@ def evaluate_intra(
     order, top1_index (N,) int (the method's top-1 database submap for every submap; entries of
     non-queries are ignored; -1 = no candidate), top1_distance (N,) in [0, 1] (lower = more
     similar). Raises BadDataset if a top-1 lies outside the query's database window.
+    ``nearest_m``: :func:`nearest_eligible_m` of the sequence, where the caller computed it
+    already (once per sequence for every method).
     """
     positions = planar_positions(positions)
     is_query, sizes = intra_windows(stamps_s, time_window_s, reference_window=reference_window)
@@ -307,7 +310,9 @@ def evaluate_intra(
     geo = np.full(rows.size, np.inf)
     has = t1 >= 0
     geo[has] = np.sqrt(((positions[t1[has]] - positions[rows[has]]) ** 2).sum(axis=1))
-    revisit = nearest_eligible_m(positions, sizes)[rows] < threshold_m
+    if nearest_m is None:
+        nearest_m = nearest_eligible_m(positions, sizes)
+    revisit = np.asarray(nearest_m)[rows] < threshold_m
     correct = geo < threshold_m
     num_revisits = int(revisit.sum())
     num_correct = int(correct.sum())
@@ -344,6 +349,7 @@ def intra_recall_vs_threshold(
     time_window_s: float,
     thresholds_m: Sequence[float] = tuple(range(1, 11)),
     reference_window: bool = False,
+    nearest_m: np.ndarray | None = None,
 ) -> np.ndarray:
     """R@1 of fixed top-1 answers as the revisit/correctness distance grows (paper Fig. 6).
 
@@ -355,7 +361,9 @@ def intra_recall_vs_threshold(
     is_query, sizes = intra_windows(stamps_s, time_window_s, reference_window=reference_window)
     rows = np.flatnonzero(is_query)
     t1 = np.asarray(top1_index, np.int64)[rows]
-    nearest = nearest_eligible_m(positions, sizes)[rows]
+    if nearest_m is None:
+        nearest_m = nearest_eligible_m(positions, sizes)
+    nearest = np.asarray(nearest_m)[rows]
     geo = np.full(rows.size, np.inf)
     has = t1 >= 0
     geo[has] = np.sqrt(((positions[t1[has]] - positions[rows[has]]) ** 2).sum(axis=1))
