@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from forestlpr_ros.bev import bev_counts, bev_slices, density_images, resize_slices
+from forestlpr_ros.bev import bev_counts, bev_slices, density_images
 from forestlpr_ros.bev.plot import render_slices_png, slice_labels
 from forestlpr_ros.cli.main import main
 from forestlpr_ros.config import BevConfig
@@ -61,25 +61,6 @@ def test_density_is_min_max_normalised_log_counts_and_an_empty_slice_is_zero():
     assert not bev_slices(np.zeros((0, 3)), CONFIG).any()
     # A slice where every cell holds the same count has no contrast: zeros, not NaN.
     assert not density_images(np.ones((1, 4, 4))).any()
-
-
-def test_resize_matches_torch_interpolate():
-    import torch
-    import torch.nn.functional as F
-
-    rng = np.random.default_rng(0)
-    slices = rng.random((5, 120, 120)).astype(np.float32)
-    for size, mode in ((480, 'bilinear'), (224, 'bilinear'), (480, 'nearest'), (50, 'nearest')):
-        ours = resize_slices(slices, size, method=mode)
-        kwargs = {'align_corners': False} if mode == 'bilinear' else {}
-        theirs = F.interpolate(
-            torch.from_numpy(slices)[None], size=(size, size), mode=mode, **kwargs
-        )
-        assert ours.shape == (5, size, size) and ours.dtype == np.float32
-        np.testing.assert_allclose(ours, theirs[0].numpy(), atol=5e-5)
-    assert resize_slices(np.full((2, 120, 120), 0.25), 480).std() < 1e-6
-    with pytest.raises(ValueError, match='bilinear'):
-        resize_slices(slices, 480, method='cubic')
 
 
 def test_picture_is_a_png_titled_by_height_band():

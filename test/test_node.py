@@ -14,7 +14,7 @@ import pytest
 from sensor_msgs.msg import PointCloud2, PointField
 
 from forestlpr_ros.errors import BadPointCloud
-from forestlpr_ros.ros.node import BoundedQueue, LatencyWindow, PoseBuffer, submap_points
+from forestlpr_ros.ros.node_plumbing import BoundedQueue, LatencyWindow, PoseBuffer, submap_points
 from forestlpr_ros.ros.pointcloud2 import numpy_to_pointcloud2
 from forestlpr_ros.ros.session import Participant
 

@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from forestlpr_ros.cli.common import add_config_options, config_from_args, print_json
+from forestlpr_ros.cli.common import add_command, add_config_options, config_from_args, print_json
 
 DEFAULT_METHODS = 'forestlpr,scancontext,scancontext_star,mapclosures'
 
@@ -44,12 +44,12 @@ is cheap. --out receives report.md, results.json, config.yaml, raw/ and plots/.
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
+    parser = add_command(
+        subparsers,
         'evaluate',
-        help='score ForestLPR, Scan Context and MapClosures under the Wild-Places protocol',
-        description=__doc__,
-        epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        'score ForestLPR, Scan Context and MapClosures under the Wild-Places protocol',
+        __doc__,
+        EPILOG,
     )
     parser.add_argument(
         '--dataset',

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from forestlpr_ros.cli.common import add_command
+
 EPILOG = """examples:
   forestlpr play results/demo/forest.bag
   forestlpr play forest.bag --rate 4 --topics /submap /odom --wait 10
@@ -22,14 +24,14 @@ this shell and the subscriber's (`make` exports it).
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
+    parser = add_command(
+        subparsers,
         'play',
-        help='publish a rosbag2 (MCAP or sqlite3) on its topics',
-        description='Publish every message of a rosbag2 on its topic with its real message '
+        'publish a rosbag2 (MCAP or sqlite3) on its topics',
+        'Publish every message of a rosbag2 on its topic with its real message '
         'type (raw CDR from the bag), paced by the bag timestamps. For machines without '
         '`ros2 bag play`; RELIABLE publishers so large submaps arrive.',
-        epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        EPILOG,
     )
     parser.add_argument('bag', metavar='BAG', help='rosbag2 folder (or its .mcap / .db3 file)')
     parser.add_argument(

@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from forestlpr_ros.cli.common import add_command
+
 EPILOG = """examples:
   forestlpr replay results/demo/forest.bag
   forestlpr replay forest.bag --out closures.csv --evaluate --plot
@@ -20,14 +22,14 @@ that got a true closure.
 def register(subparsers: argparse._SubParsersAction) -> None:
     from forestlpr_ros.cli.common import add_config_options
 
-    parser = subparsers.add_parser(
+    parser = add_command(
+        subparsers,
         'replay',
-        help='run loop-closure detection over a rosbag2 offline',
-        description='Feed every submap of a rosbag2 (MCAP or sqlite3) to the same '
+        'run loop-closure detection over a rosbag2 offline',
+        'Feed every submap of a rosbag2 (MCAP or sqlite3) to the same '
         'LoopClosureDetector lpr_node runs, as fast as it goes; print the closures, write them '
         'as CSV, and with ground-truth poses score and plot them.',
-        epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        EPILOG,
     )
     parser.add_argument('bag', metavar='BAG', help='rosbag2 folder (or its .mcap / .db3 file)')
     parser.add_argument('--topic', default='/submap', help='PointCloud2 topic (default /submap)')

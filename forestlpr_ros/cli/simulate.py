@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from forestlpr_ros.cli.common import add_command
+
 EPILOG = """examples:
   forestlpr simulate --preset anymal --sequences 2 --submaps 300 --seed 7 --out data/sim
   forestlpr simulate --preset karawatha --submaps 200 --out data/sim --bag --plot
@@ -28,16 +30,16 @@ column and nothing is written. The same arguments always write the same bytes.
 def register(subparsers: argparse._SubParsersAction) -> None:
     from forestlpr_ros.sim.config import PRESETS
 
-    parser = subparsers.add_parser(
+    parser = add_command(
+        subparsers,
         'simulate',
-        help='simulate a forest LiDAR dataset (submaps, poses, bags)',
-        description=(
+        'simulate a forest LiDAR dataset (submaps, poses, bags)',
+        (
             'Scan procedural forests with a simulated VLP-16 along routes that revisit places, '
             'accumulate 1 s windows into 60 m submaps and write them in the Wild-Places layout '
             '<out>/<env>/<seq>/Clouds/<stamp_ns>.pcd + poses.csv.'
         ),
-        epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        EPILOG,
     )
     parser.add_argument('--preset', choices=sorted(PRESETS), default='anymal', help='environment')
     parser.add_argument('--sequences', type=int, default=2, help='sequences (default 2)')

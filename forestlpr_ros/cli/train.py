@@ -10,7 +10,7 @@ import os
 import time
 from pathlib import Path
 
-from forestlpr_ros.cli.common import add_config_options, print_json
+from forestlpr_ros.cli.common import add_command, add_config_options, print_json
 
 EPILOG = """examples:
   forestlpr train --dataset data/train --val-dataset data/val \\
@@ -70,12 +70,12 @@ def default_cache_dir() -> Path:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
+    parser = add_command(
+        subparsers,
         'train',
-        help='train the ForestLPR model (two stages, triplet loss, hard negatives)',
-        description=__doc__,
-        epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        'train the ForestLPR model (two stages, triplet loss, hard negatives)',
+        __doc__,
+        EPILOG,
     )
     parser.add_argument(
         '--dataset',

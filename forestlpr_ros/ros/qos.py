@@ -31,6 +31,19 @@ RELIABILITY = {
 }
 
 
+def _keep_last(
+    depth: int,
+    reliability: ReliabilityPolicy,
+    durability: DurabilityPolicy = DurabilityPolicy.VOLATILE,
+) -> QoSProfile:
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=depth,
+        reliability=reliability,
+        durability=durability,
+    )
+
+
 def reliability_policy(name: str) -> ReliabilityPolicy:
     """``'reliable'`` / ``'best_effort'`` -> the rclpy enum; anything else is BadConfig."""
     try:
@@ -44,72 +57,37 @@ def reliability_policy(name: str) -> ReliabilityPolicy:
 def submap_qos(config: NodeConfig) -> QoSProfile:
     """Subscription QoS for submaps: KEEP_LAST ``qos_depth``, VOLATILE, configurable
     reliability (RELIABLE by default)."""
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=max(1, int(config.qos_depth)),
-        reliability=reliability_policy(config.reliability),
-        durability=DurabilityPolicy.VOLATILE,
-    )
+    return _keep_last(max(1, int(config.qos_depth)), reliability_policy(config.reliability))
 
 
 def odom_qos() -> QoSProfile:
     """Odometry is small and frequent: best effort matches every publisher, depth 50 keeps a
     burst between two executor wake-ups."""
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=50,
-        reliability=ReliabilityPolicy.BEST_EFFORT,
-        durability=DurabilityPolicy.VOLATILE,
-    )
+    return _keep_last(50, ReliabilityPolicy.BEST_EFFORT)
 
 
 def result_qos() -> QoSProfile:
     """Loop-closure outputs (LIO-SAM array and rich record): RELIABLE, depth 100, VOLATILE;
     compatible with reliable and best-effort subscribers."""
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=100,
-        reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.VOLATILE,
-    )
+    return _keep_last(100, ReliabilityPolicy.RELIABLE)
 
 
 def latched_qos() -> QoSProfile:
     """State topics (markers): RELIABLE, TRANSIENT_LOCAL, depth 1."""
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=1,
-        reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.TRANSIENT_LOCAL,
-    )
+    return _keep_last(1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 def diagnostics_qos() -> QoSProfile:
     """The conventional /diagnostics QoS (what diagnostic_updater uses): reliable, depth 10."""
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=10,
-        reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.VOLATILE,
-    )
+    return _keep_last(10, ReliabilityPolicy.RELIABLE)
 
 
 def clock_qos() -> QoSProfile:
     """/clock as rclcpp's ClockQoS and ``ros2 bag play --clock`` publish it: best effort,
     depth 1 (rclpy's time source subscribes so)."""
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=1,
-        reliability=ReliabilityPolicy.BEST_EFFORT,
-        durability=DurabilityPolicy.VOLATILE,
-    )
+    return _keep_last(1, ReliabilityPolicy.BEST_EFFORT)
 
 
 def player_qos(reliability: str = 'reliable', depth: int = 10) -> QoSProfile:
     """Publisher QoS of `forestlpr play`: reliable by default so big clouds arrive."""
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=max(1, int(depth)),
-        reliability=reliability_policy(reliability),
-        durability=DurabilityPolicy.VOLATILE,
-    )
+    return _keep_last(max(1, int(depth)), reliability_policy(reliability))
