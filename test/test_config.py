@@ -1,5 +1,6 @@
 """The typed configuration: defaults, YAML round trip, overrides, clear errors."""
 
+import numpy as np
 import pytest
 import yaml
 
@@ -88,3 +89,47 @@ def test_hash_changes_with_content():
     other = with_overrides(base, {'model.output_dim': 256})
     assert config_hash(base.model) == config_hash(ForestLPRConfig().model)
     assert config_hash(base.model) != config_hash(other.model)
+
+
+def test_field_intervals_are_checked_where_they_are_declared():
+    from forestlpr_ros.config import BevConfig, DenoiseConfig, VerificationConfig
+    from forestlpr_ros.schema import interval, leaf_fields
+
+    assert interval('[1, 1000]') == {'ge': 1.0, 'le': 1000.0}
+    assert interval('(0, inf)') == {'gt': 0.0}
+    assert interval('(-inf, 1)') == {'lt': 1.0}
+    with pytest.raises(ValueError, match='not an interval'):
+        interval('1..1000')
+    with pytest.raises(BadConfig, match=r'preprocess.denoise.neighbors must be in \[1, 1000\]'):
+        DenoiseConfig(neighbors=0)
+    with pytest.raises(BadConfig, match=r'preprocess.denoise.voxel_size must be > 0, got 0'):
+        DenoiseConfig(voxel_size=0.0)
+    with pytest.raises(BadConfig, match=r'verification.min_fitness must be in \[0, 1\]'):
+        VerificationConfig(min_fitness=1.5)
+    with pytest.raises(BadConfig, match='bev.num_slices must be in'):
+        BevConfig(num_slices=65)
+    fields = leaf_fields(ForestLPRConfig)
+    assert set(fields) == set(flatten(ForestLPRConfig()))
+    assert all(spec.doc for spec in fields.values())  # every parameter explains itself
+    live = {name for name, spec in fields.items() if spec.live}
+    assert 'policy.distance_threshold' in live and 'database.top_k' in live
+    assert not any(name.startswith(('preprocess.', 'bev.', 'model.')) for name in live)
+    assert 'database.index' not in live and 'node.submap_topic' not in live
+
+
+def test_the_frontend_rasterises_with_its_own_configuration():
+    from forestlpr_ros.bench.clouds import forest_like_cloud
+    from forestlpr_ros.bev import bev_slices
+    from forestlpr_ros.frontend import Frontend
+    from forestlpr_ros.preprocessing import Preprocessor
+
+    config = with_overrides(
+        ForestLPRConfig(), {'bev.num_slices': 4, 'preprocess.crop_radius': 25.0}
+    )
+    points = forest_like_cloud(60_000, seed=3)
+    seen = Frontend(config).run(points)
+    assert seen.slices.shape == (4, 120, 120) and seen.slices.dtype == np.float32
+    assert seen.preprocess_ms > 0 and seen.bev_ms > 0
+    assert np.hypot(seen.result.points[:, 0], seen.result.points[:, 1]).max() <= 25.0
+    by_hand = bev_slices(Preprocessor(config.preprocess).run(points).points, config.bev)
+    np.testing.assert_array_equal(seen.slices, by_hand)

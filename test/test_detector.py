@@ -229,3 +229,20 @@ def test_reranking_puts_the_place_that_lines_up_first(clouds, extractor):
     assert closure.match_id == 2 and closure.verified
     with pytest.raises(BadConfig, match='rerank_min_correlation'):
         make_config(**{'verification.rerank_min_correlation': 1.5})
+
+
+def test_update_config_takes_run_time_settings_and_refuses_the_rest(clouds, extractor):
+    detector = LoopClosureDetector(make_config(), extractor=extractor)
+    detector.process(clouds['place'], 0)
+    stricter = with_overrides(
+        detector.config, {'policy.distance_threshold': 0.0, 'database.top_k': 3}
+    )
+    detector.update_config(stricter)
+    assert detector.policy.config.distance_threshold == 0.0
+    assert detector.database.config.top_k == 3
+    assert detector.process(clouds['revisit'], 10 * SECOND) == []  # no top-1 is below 0
+    assert detector.last_decision.reason != 'no_candidates'
+    for fixed in ({'preprocess.crop_radius': 20.0}, {'database.index': 'hnsw'}):
+        with pytest.raises(BadConfig, match='fixed once the detector is built'):
+            detector.update_config(with_overrides(detector.config, fixed))
+    assert detector.config == stricter  # a refused change leaves everything as it was

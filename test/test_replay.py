@@ -102,3 +102,32 @@ def test_replay_cli_reports_a_missing_topic(revisit_bag, capsys):
     path, _, _ = revisit_bag
     assert main(['replay', str(path), '--topic', '/nope']) == 1
     assert "'/nope'" in capsys.readouterr().err
+
+
+def test_closures_csv_round_trips_through_the_record_row(tmp_path):
+    from scipy.spatial.transform import Rotation
+
+    from forestlpr_ros.loop_closure.replay import read_closures, write_closures_csv
+    from forestlpr_ros.loop_closure.types import CSV_COLUMNS, LoopClosure
+
+    transform = np.eye(4)
+    transform[:3, :3] = Rotation.from_euler('z', -2.9).as_matrix()  # qw < 0 before the sign rule
+    transform[:3, 3] = (3.5, -1.25, 0.125)
+    closures = [
+        LoopClosure(41, 7, 1_700_000_123_456_789_012, 5, 0.25, True, 0.875, 0.125, transform),
+        LoopClosure(42, 8, 1_700_000_200_000_000_000, 6, 1.5),  # unverified: the defaults
+    ]
+    path = write_closures_csv(tmp_path / 'closures.csv', closures)
+    assert path.read_text().splitlines()[0].split(',') == list(CSV_COLUMNS)
+    back = read_closures(path)
+    for original, row in zip(closures, back):
+        assert (row.query_id, row.match_id) == (original.query_id, original.match_id)
+        assert (row.query_stamp_ns, row.match_stamp_ns) == (
+            original.query_stamp_ns,
+            original.match_stamp_ns,
+        )
+        assert row.verified is original.verified and row.distance == original.distance
+        assert row.fitness == original.fitness
+        np.testing.assert_allclose(row.transform, original.transform, atol=1e-8)
+        assert row.query_session is None and np.isnan(row.covariance).all()  # not in the CSV
+    assert np.isinf(back[1].rmse)
