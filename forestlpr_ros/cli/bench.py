@@ -1,4 +1,7 @@
-"""`forestlpr bench NAME`: benchmark commands that print medians (and --json)."""
+"""`forestlpr bench NAME`: benchmark commands that print medians (and --json).
+
+Benchmarks are commands, not timed tests: they print medians per stage.
+"""
 
 from __future__ import annotations
 
@@ -8,14 +11,11 @@ import importlib
 from forestlpr_ros.bench import BENCHMARKS
 from forestlpr_ros.cli.common import add_config_options, config_from_args, print_json
 
+SUMMARY = 'run a benchmark (medians, peers measured in the same run)'
+EPILOG = 'example: forestlpr bench preprocess --points 300000 --json'
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
-        'bench',
-        help='run a benchmark (medians, peers measured in the same run)',
-        description='Benchmarks are commands, not timed tests: they print medians per stage.',
-        epilog='example: forestlpr bench preprocess --points 300000 --json',
-    )
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     benches = parser.add_subparsers(dest='benchmark', metavar='NAME')
     benches.required = True
     for name, module_name in BENCHMARKS.items():

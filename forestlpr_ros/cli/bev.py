@@ -1,11 +1,18 @@
-"""`forestlpr bev CLOUD --out slices.png [--npy slices.npy]`: a submap's BEV density slices."""
+"""`forestlpr bev CLOUD --out slices.png [--npy slices.npy]`: a submap's BEV density slices.
+
+Preprocess one point cloud (.pcd or float32 .bin in the sensor frame: denoise, CSF ground,
+height above ground, 1-6 m band) and write its BEV density slices side by side as a PNG
+(forward +x up, left +y on the left).
+"""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-from forestlpr_ros.cli.common import add_command, add_config_options, config_from_args
+from forestlpr_ros.cli.common import add_config_options, config_from_args
+
+SUMMARY = "write a point cloud's BEV density slices as a picture (and .npy)"
 
 EPILOG = """examples:
   forestlpr bev submap.pcd --out slices.png
@@ -13,18 +20,7 @@ EPILOG = """examples:
 """
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = add_command(
-        subparsers,
-        'bev',
-        "write a point cloud's BEV density slices as a picture (and .npy)",
-        (
-            'Preprocess one point cloud (.pcd or float32 .bin in the sensor frame: denoise, '
-            'CSF ground, height above ground, 1-6 m band) and write its BEV density slices '
-            'side by side as a PNG (forward +x up, left +y on the left).'
-        ),
-        EPILOG,
-    )
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('cloud', metavar='CLOUD', help='point cloud file (.pcd or .bin)')
     parser.add_argument('--out', required=True, metavar='PNG', help='picture to write')
     parser.add_argument(

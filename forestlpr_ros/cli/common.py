@@ -31,16 +31,3 @@ def print_json(payload: Any) -> None:
     json.dump(payload, sys.stdout, indent=None, sort_keys=False)
     sys.stdout.write('\n')
     sys.stdout.flush()
-
-
-def add_command(
-    subparsers: argparse._SubParsersAction, name: str, summary: str, description: str, epilog: str
-) -> argparse.ArgumentParser:
-    """A subcommand whose description and examples (``epilog``) print as written."""
-    return subparsers.add_parser(
-        name,
-        help=summary,
-        description=description,
-        epilog=epilog,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )

@@ -27,8 +27,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from forestlpr_ros.cli.common import add_command
 from forestlpr_ros.io.stamps import NS_PER_S
+
+SUMMARY = 'simulate a forest, run lpr_node on it over DDS, score and plot the closures'
 
 EPILOG = """examples:
   forestlpr demo --out results/demo
@@ -37,18 +38,7 @@ EPILOG = """examples:
 """
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = add_command(
-        subparsers,
-        'demo',
-        'simulate a forest, run lpr_node on it over DDS, score and plot the closures',
-        (
-            'Simulate a small forest sequence with revisits, start lpr_node with the shipped '
-            'weights as a real process, play the bag into it over DDS, print each loop '
-            'closure as it arrives, and end with a summary against ground truth and a plot.'
-        ),
-        EPILOG,
-    )
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--out', default='results/demo', metavar='DIR', help='output folder')
     parser.add_argument('--preset', default='anymal', help='simulator preset (default anymal)')
     parser.add_argument('--seed', type=int, default=3, help='simulator seed')

@@ -9,9 +9,11 @@ import sys
 import time
 from pathlib import Path
 
-from forestlpr_ros.cli.common import add_command, add_config_options, config_from_args, print_json
+from forestlpr_ros.cli.common import add_config_options, config_from_args, print_json
 
 DEFAULT_METHODS = 'forestlpr,scancontext,scancontext_star,mapclosures'
+
+SUMMARY = 'score ForestLPR, Scan Context and MapClosures under the Wild-Places protocol'
 
 EPILOG = """examples:
   forestlpr evaluate --dataset data/wildplaces --sequences V-03,V-04 --out results/eval
@@ -43,14 +45,7 @@ is cheap. --out receives report.md, results.json, config.yaml, raw/ and plots/.
 """
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = add_command(
-        subparsers,
-        'evaluate',
-        'score ForestLPR, Scan Context and MapClosures under the Wild-Places protocol',
-        __doc__,
-        EPILOG,
-    )
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         '--dataset',
         required=True,

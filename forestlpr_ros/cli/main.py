@@ -9,7 +9,8 @@ import sys
 from forestlpr_ros import __version__
 from forestlpr_ros.errors import ForestLPRError
 
-# Each name is a module forestlpr_ros.cli.<name> with register(subparsers); heavy imports
+# Each name is a module forestlpr_ros.cli.<name> with SUMMARY, EPILOG, a docstring (the
+# description) and add_arguments(parser), which sets ``func``; heavy imports
 # (torch, open3d, rclpy) happen inside the commands, so `forestlpr --help` stays fast.
 COMMANDS = ['config', 'bev', 'simulate', 'train', 'evaluate', 'replay', 'play', 'demo', 'bench']
 
@@ -31,7 +32,15 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest='command', metavar='COMMAND')
     subparsers.required = True
     for name in COMMANDS:
-        importlib.import_module(f'forestlpr_ros.cli.{name}').register(subparsers)
+        module = importlib.import_module(f'forestlpr_ros.cli.{name}')
+        command = subparsers.add_parser(
+            name,
+            help=module.SUMMARY,
+            description=module.__doc__,
+            epilog=module.EPILOG,
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+        module.add_arguments(command)
     return parser
 
 

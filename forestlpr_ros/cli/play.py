@@ -1,11 +1,16 @@
-"""`forestlpr play BAG`: publish a bag's messages on their topics (no `ros2 bag play` needed)."""
+"""`forestlpr play BAG`: publish a bag's messages on their topics (no `ros2 bag play` needed).
+
+Publish every message of a rosbag2 on its topic with its real message type (raw CDR from the
+bag), paced by the bag timestamps. For machines without `ros2 bag play`; RELIABLE publishers
+so large submaps arrive.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
 
-from forestlpr_ros.cli.common import add_command
+SUMMARY = 'publish a rosbag2 (MCAP or sqlite3) on its topics'
 
 EPILOG = """examples:
   forestlpr play results/demo/forest.bag
@@ -23,16 +28,7 @@ this shell and the subscriber's (`make` exports it).
 """
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = add_command(
-        subparsers,
-        'play',
-        'publish a rosbag2 (MCAP or sqlite3) on its topics',
-        'Publish every message of a rosbag2 on its topic with its real message '
-        'type (raw CDR from the bag), paced by the bag timestamps. For machines without '
-        '`ros2 bag play`; RELIABLE publishers so large submaps arrive.',
-        EPILOG,
-    )
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('bag', metavar='BAG', help='rosbag2 folder (or its .mcap / .db3 file)')
     parser.add_argument(
         '-r', '--rate', type=float, default=1.0, help='playback speed factor (default: 1.0)'

@@ -1,4 +1,9 @@
-"""`forestlpr replay BAG`: the node's detector over a rosbag2, offline, as fast as it goes."""
+"""`forestlpr replay BAG`: the node's detector over a rosbag2, offline, as fast as it goes.
+
+Feed every submap of a rosbag2 (MCAP or sqlite3) to the same LoopClosureDetector lpr_node
+runs, as fast as it goes; print the closures, write them as CSV, and with ground-truth poses
+score and plot them.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from forestlpr_ros.cli.common import add_command
+SUMMARY = 'run loop-closure detection over a rosbag2 offline'
 
 EPILOG = """examples:
   forestlpr replay results/demo/forest.bag
@@ -19,18 +24,9 @@ that got a true closure.
 """
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     from forestlpr_ros.cli.common import add_config_options
 
-    parser = add_command(
-        subparsers,
-        'replay',
-        'run loop-closure detection over a rosbag2 offline',
-        'Feed every submap of a rosbag2 (MCAP or sqlite3) to the same '
-        'LoopClosureDetector lpr_node runs, as fast as it goes; print the closures, write them '
-        'as CSV, and with ground-truth poses score and plot them.',
-        EPILOG,
-    )
     parser.add_argument('bag', metavar='BAG', help='rosbag2 folder (or its .mcap / .db3 file)')
     parser.add_argument('--topic', default='/submap', help='PointCloud2 topic (default /submap)')
     parser.add_argument(

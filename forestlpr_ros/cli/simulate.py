@@ -1,10 +1,15 @@
-"""`forestlpr simulate`: write a synthetic forest LiDAR dataset (Wild-Places layout, bags)."""
+"""`forestlpr simulate`: write a synthetic forest LiDAR dataset (Wild-Places layout, bags).
+
+Scan procedural forests with a simulated VLP-16 along routes that revisit places, accumulate
+1 s windows into 60 m submaps and write them in the Wild-Places layout
+<out>/<env>/<seq>/Clouds/<stamp_ns>.pcd + poses.csv.
+"""
 
 from __future__ import annotations
 
 import argparse
 
-from forestlpr_ros.cli.common import add_command
+SUMMARY = 'simulate a forest LiDAR dataset (submaps, poses, bags)'
 
 EPILOG = """examples:
   forestlpr simulate --preset anymal --sequences 2 --submaps 300 --seed 7 --out data/sim
@@ -27,20 +32,9 @@ column and nothing is written. The same arguments always write the same bytes.
 """
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     from forestlpr_ros.sim.config import PRESETS
 
-    parser = add_command(
-        subparsers,
-        'simulate',
-        'simulate a forest LiDAR dataset (submaps, poses, bags)',
-        (
-            'Scan procedural forests with a simulated VLP-16 along routes that revisit places, '
-            'accumulate 1 s windows into 60 m submaps and write them in the Wild-Places layout '
-            '<out>/<env>/<seq>/Clouds/<stamp_ns>.pcd + poses.csv.'
-        ),
-        EPILOG,
-    )
     parser.add_argument('--preset', choices=sorted(PRESETS), default='anymal', help='environment')
     parser.add_argument('--sequences', type=int, default=2, help='sequences (default 2)')
     parser.add_argument(

@@ -10,7 +10,9 @@ import os
 import time
 from pathlib import Path
 
-from forestlpr_ros.cli.common import add_command, add_config_options, print_json
+from forestlpr_ros.cli.common import add_config_options, print_json
+
+SUMMARY = 'train the ForestLPR model (two stages, triplet loss, hard negatives)'
 
 EPILOG = """examples:
   forestlpr train --dataset data/train --val-dataset data/val \\
@@ -69,14 +71,7 @@ def default_cache_dir() -> Path:
     return Path(base) / 'forestlpr_ros' / 'bev'
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = add_command(
-        subparsers,
-        'train',
-        'train the ForestLPR model (two stages, triplet loss, hard negatives)',
-        __doc__,
-        EPILOG,
-    )
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         '--dataset',
         required=True,
