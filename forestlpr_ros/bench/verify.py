@@ -28,6 +28,9 @@ import time
 
 import numpy as np
 
+#: ``forestlpr bench verify`` takes --config / --set (``args.forestlpr_config``), e.g.
+#: ``--set verification.min_fitness=0.4``.
+CONFIGURABLE = True
 KINDS = ('revisit', 'mid', 'far', 'other_world')
 CORRECT_M = 1.0
 CORRECT_DEG = 5.0
@@ -56,13 +59,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--revisit-m', type=float, default=3.0, help='revisit distance (3)')
     parser.add_argument('--far-m', type=float, default=25.0, help='other-place distance (25)')
     parser.add_argument('--mid', action='store_true', help='also test 3-15 m pairs')
-    parser.add_argument(
-        '--set',
-        metavar='KEY=VALUE',
-        action='append',
-        default=[],
-        help='configuration override, e.g. --set verification.min_fitness=0.4',
-    )
 
 
 def _submaps(args: argparse.Namespace):
@@ -143,15 +139,11 @@ def _pairs(stamps, poses, sequences, worlds, args, rng) -> list[tuple[str, int, 
 
 
 def run(args: argparse.Namespace) -> dict:
-    from forestlpr_ros.config import ForestLPRConfig, parse_override, with_overrides
     from forestlpr_ros.errors import BadPointCloud
     from forestlpr_ros.loop_closure.verification import GeometricVerifier, SubmapGeometry
     from forestlpr_ros.preprocessing import Preprocessor
 
-    config = ForestLPRConfig()
-    overrides = dict(parse_override(item) for item in args.set)
-    if overrides:
-        config = with_overrides(config, overrides)
+    config = args.forestlpr_config
     stamps, poses, sequences, worlds, clouds = _submaps(args)
     preprocessor = Preprocessor(config.preprocess)
     verifier = GeometricVerifier(config.verification, config.bev)

@@ -177,12 +177,7 @@ def parse_pcd(blob: bytes, *, source: str = '<bytes>') -> PointCloud:
     else:
         points = _decode_binary_compressed(body, header, source)
     return PointCloud(
-        points=points,
-        width=header.width,
-        height=header.height,
-        viewpoint=header.viewpoint,
-        encoding=header.encoding,
-        version=header.version,
+        points, header.width, header.height, header.viewpoint, header.encoding, header.version
     )
 
 
@@ -291,14 +286,7 @@ def _header_from_entries(
         )
     version = entries.get('VERSION', ['0.7'])[0]
     return PcdHeader(
-        version=version,
-        fields=tuple(fields),
-        width=width,
-        height=height,
-        viewpoint=viewpoint,
-        points=points,
-        encoding=encoding,
-        data_offset=data_offset,
+        version, tuple(fields), width, height, viewpoint, points, encoding, data_offset
     )
 
 

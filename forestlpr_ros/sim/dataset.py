@@ -20,11 +20,12 @@ inventory's and generated routes are laid inside its extent.
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 from collections.abc import Iterator
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -152,25 +153,11 @@ def _warn_outside(simulator: SubmapSimulator, stem_map: StemMap, sequence: int) 
 
 
 def simulate_sequence(
-    preset_or_config: str | SimConfig = 'anymal',
-    *,
-    seed: int = 0,
-    sequence: int = 0,
-    submaps: int | None = 100,
-    trajectory: str | os.PathLike | None = None,
-    trajectory_as: str = 'body',
-    stems: str | os.PathLike | StemMap | None = None,
+    preset_or_config: str | SimConfig = 'anymal', **options: Any
 ) -> Iterator[SimSubmap]:
-    """Simulate one sequence in memory, yielding (stamp_ns, points (N, 3) float32, pose)."""
-    for submap in build_sequence(
-        preset_or_config,
-        seed=seed,
-        sequence=sequence,
-        submaps=submaps,
-        trajectory=trajectory,
-        trajectory_as=trajectory_as,
-        stems=stems,
-    ):
+    """Simulate one sequence in memory, yielding (stamp_ns, points (N, 3) float32, pose);
+    ``options`` are :func:`build_sequence`'s (seed, sequence, submaps, trajectory, ...)."""
+    for submap in build_sequence(preset_or_config, **options):
         yield SimSubmap(submap.stamp_ns, submap.points, submap.pose)
 
 
@@ -219,17 +206,12 @@ def simulate_dataset(
     if sequences < 1:
         raise BadConfig(f'sequences must be >= 1, got {sequences!r}')
     world = make_world(config, seed, stems)
+    one_sequence = functools.partial(
+        build_sequence, config, seed=seed, submaps=submaps, world=world
+    )
     pending: list[SubmapSimulator | None] = [
-        build_sequence(
-            config,
-            seed=seed,
-            sequence=sequence,
-            submaps=submaps,
-            trajectory=trajectory,
-            trajectory_as=trajectory_as,
-            world=world,
-        )
-        for sequence in range(sequences)
+        one_sequence(sequence=index, trajectory=trajectory, trajectory_as=trajectory_as)
+        for index in range(sequences)
     ]
     paths = [simulator.trajectory.path_xy() for simulator in pending]
     total = sum(len(simulator) for simulator in pending)
