@@ -89,7 +89,7 @@ def check_bounds(name: str, value: Any, metadata: Any) -> None:
     raise BadConfig(f'{name} must be {"<" if high_open else "<="} {high:g}, got {value!r}')
 
 
-def choices_text(choices: tuple[Any, ...]) -> str:
+def _choices_text(choices: tuple[Any, ...]) -> str:
     if len(choices) == 2:
         return f'{choices[0]!r} or {choices[1]!r}'
     return f'one of {list(choices)!r}'
@@ -114,7 +114,7 @@ def check_section(section: Any) -> None:
     for name, metadata, choices in _leaf_fields(type(section)):
         value = getattr(section, name)
         if choices and value not in choices:
-            raise BadConfig(f'{prefix}{name} must be {choices_text(choices)}, got {value!r}')
+            raise BadConfig(f'{prefix}{name} must be {_choices_text(choices)}, got {value!r}')
         check_bounds(f'{prefix}{name}', value, metadata)
 
 

@@ -21,11 +21,6 @@ def ns_to_s(stamp_ns: int) -> float:
     return seconds + nanoseconds * 1e-9
 
 
-def s_to_ns(stamp_s: float) -> int:
-    """float seconds -> the nearest int nanoseconds."""
-    return int(round(float(stamp_s) * NS_PER_S))
-
-
 def split_ns(stamp_ns: int) -> tuple[int, int]:
     """int nanoseconds -> (sec, nanosec) as in builtin_interfaces/Time (floor division)."""
     return divmod(int(stamp_ns), NS_PER_S)

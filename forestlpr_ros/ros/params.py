@@ -52,12 +52,6 @@ def _fields() -> dict[str, FieldSpec]:
     return leaf_fields(ForestLPRConfig)
 
 
-def is_read_only(name: str) -> bool:
-    """Whether the parameter is fixed at start (its field is not ``live``)."""
-    spec = _fields().get(name)
-    return spec is None or not spec.live
-
-
 def _parameter_type(value: Any) -> int:
     if isinstance(value, bool):
         return ParameterType.PARAMETER_BOOL
