@@ -79,6 +79,18 @@ class ForestScene:
     trunk_radius: np.ndarray  # (T,) float64, m
 
 
+def _ball_offsets(
+    rng: np.random.Generator, balls: int, count: int, radial_power: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(ball index (count,), offsets (count, 3) in the unit ball) of points scattered over
+    ``balls`` balls; the radius is uniform ** ``radial_power`` (1/3: uniform in volume)."""
+    which = rng.integers(0, balls, count)
+    offsets = rng.normal(size=(len(which), 3))
+    offsets /= np.linalg.norm(offsets, axis=1, keepdims=True)
+    offsets *= rng.random((len(which), 1)) ** radial_power
+    return which, offsets
+
+
 def _ranges(rng: np.random.Generator, n: int, half_size: float, scale: float) -> np.ndarray:
     """n horizontal positions (n,2) with gamma(2, scale) range, inside the square, r >= 1 m."""
     out = np.empty((0, 2))
@@ -173,10 +185,7 @@ def forest_scene(
     shrub_xy = _ranges(rng, num_shrubs, half_size, 2 * range_scale)
     shrub_r = rng.uniform(0.3, 1.2, num_shrubs)
     shrub_h = rng.uniform(0.3, 2.2, num_shrubs)
-    which = rng.integers(0, num_shrubs, counts[SHRUB])
-    u = rng.normal(size=(len(which), 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    u *= rng.random((len(which), 1)) ** (1 / 3)
+    which, u = _ball_offsets(rng, num_shrubs, counts[SHRUB], 1 / 3)  # uniform in the ball
     sx = shrub_xy[which, 0] + u[:, 0] * shrub_r[which]
     sy = shrub_xy[which, 1] + u[:, 1] * shrub_r[which]
     sz = terrain.height(sx, sy) + 0.15 + shrub_h[which] * 0.5 * (1 + u[:, 2])
@@ -188,10 +197,7 @@ def forest_scene(
     blob_xy = _ranges(rng, num_blobs, half_size, 2 * range_scale)
     blob_r = rng.uniform(0.4, 1.8, num_blobs)
     blob_h = rng.uniform(1.2, 5.5, num_blobs)
-    which = rng.integers(0, num_blobs, counts[FOLIAGE])
-    u = rng.normal(size=(len(which), 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    u *= rng.random((len(which), 1)) ** 0.5  # denser towards the outside, like leaves
+    which, u = _ball_offsets(rng, num_blobs, counts[FOLIAGE], 0.5)  # denser outside, like leaves
     fx = blob_xy[which, 0] + u[:, 0] * blob_r[which]
     fy = blob_xy[which, 1] + u[:, 1] * blob_r[which]
     fz = terrain.height(fx, fy) + blob_h[which] + 0.6 * blob_r[which] * u[:, 2]
