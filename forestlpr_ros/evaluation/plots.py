@@ -36,6 +36,14 @@ def _pyplot():
     return plt
 
 
+def _save(plt: Any, fig: Any, path: Path) -> Path:
+    """Write ``fig`` as a PNG and free it (a long evaluation draws hundreds)."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot_pr_curves(evaluation: Evaluation, out_dir: Path) -> list[Path]:
     plt = _pyplot()
     written = []
@@ -55,11 +63,7 @@ def plot_pr_curves(evaluation: Evaluation, out_dir: Path) -> list[Path]:
         ax.grid(alpha=0.3)
         if drawn:
             ax.legend(fontsize=8, loc='lower left')
-        path = out_dir / f'pr_{_safe(seq)}.png'
-        fig.tight_layout()
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        written.append(path)
+        written.append(_save(plt, fig, out_dir / f'pr_{_safe(seq)}.png'))
     return written
 
 
@@ -89,11 +93,7 @@ def plot_matches(evaluation: Evaluation, out_dir: Path) -> list[Path]:
             ax.set_title(f'{method} on {seq}: top-1 matches at the best-F1 threshold', fontsize=9)
             if ax.get_legend_handles_labels()[0]:
                 ax.legend(fontsize=8, loc='best')
-            path = out_dir / f'matches_{_safe(method)}_{_safe(seq)}.png'
-            fig.tight_layout()
-            fig.savefig(path, dpi=110)
-            plt.close(fig)
-            written.append(path)
+            written.append(_save(plt, fig, out_dir / f'matches_{_safe(method)}_{_safe(seq)}.png'))
     return written
 
 
@@ -113,11 +113,7 @@ def plot_r1_vs_distance(evaluation: Evaluation, out_dir: Path) -> list[Path]:
         ax.set_title(f'{seq}: intra-sequence R@1 vs distance threshold', fontsize=9)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc='lower right')
-        path = out_dir / f'r1_vs_distance_{_safe(seq)}.png'
-        fig.tight_layout()
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        written.append(path)
+        written.append(_save(plt, fig, out_dir / f'r1_vs_distance_{_safe(seq)}.png'))
     return written
 
 
