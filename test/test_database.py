@@ -364,7 +364,7 @@ def test_atomic_writes_get_the_usual_file_mode(tmp_path) -> None:
 def test_saving_an_empty_database_keeps_the_map_as_a_backup(tmp_path):
     import stat
 
-    from forestlpr_ros.database.place_db import backups, keep_backup, stored_count
+    from forestlpr_ros.database.snapshot import backups, keep_backup, stored_count
     from forestlpr_ros.io import atomic
 
     directory = tmp_path / 'db'
@@ -426,7 +426,7 @@ EMPTY_SAVE_SCRIPT = FSYNC_KILLER + textwrap.dedent(
 def test_kill_while_an_empty_save_keeps_the_backup_never_loses_the_map(tmp_path):
     import shutil
 
-    from forestlpr_ros.database.place_db import backups
+    from forestlpr_ros.database.snapshot import backups
 
     directory = tmp_path / 'db'
     filled(count=10)[0].save(directory)

@@ -104,7 +104,8 @@ def test_a_bag_played_twice_and_a_reset_never_lose_the_map(tmp_path, places):
     from rclpy.parameter import Parameter
     from rclpy.parameter_client import AsyncParameterClient
 
-    from forestlpr_ros.database.place_db import PlaceDatabase, backups, stored_count
+    from forestlpr_ros.database.place_db import PlaceDatabase
+    from forestlpr_ros.database.snapshot import backups, stored_count
     from forestlpr_ros.ros.player import play_bag
 
     bag = _bag(tmp_path / 'forest_bag', places, [0, 1, 0])

@@ -519,7 +519,7 @@ class LprNode(Node):
         )
 
     def _load_database(self, path: Path) -> None:
-        from forestlpr_ros.database.place_db import backups
+        from forestlpr_ros.database.snapshot import backups
 
         database = self.detector.load_database(path)
         kept = backups(path)
@@ -532,7 +532,7 @@ class LprNode(Node):
     def save_database(self) -> str:
         """Save to node.database_path (atomic); returns a one-line summary. The first save
         after a reset first keeps the snapshot on disk as a backup folder."""
-        from forestlpr_ros.database.place_db import keep_backup
+        from forestlpr_ros.database.snapshot import keep_backup
 
         if self._database_path is None:
             raise BadConfig('node.database_path is empty: nowhere to save the database')
