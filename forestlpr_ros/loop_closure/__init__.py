@@ -2,19 +2,23 @@
 
 from forestlpr_ros.loop_closure.policy import CandidatePolicy, PolicyDecision
 from forestlpr_ros.loop_closure.types import LoopClosure
-from forestlpr_ros.loop_closure.verification import (
-    GeometricVerifier,
-    SubmapGeometry,
-    VerificationResult,
-)
+
+# Verification pulls in open3d and the detector torch and the model: each is imported only
+# when asked for, so the record (forestlpr_ros.ros.messages, lpr_node's start-up checks)
+# stays light.
+_LAZY = {
+    'GeometricVerifier': 'verification',
+    'SubmapGeometry': 'verification',
+    'VerificationResult': 'verification',
+    'LoopClosureDetector': 'detector',
+}
 
 
 def __getattr__(name: str):
-    # The detector pulls in torch and the model; import it only when asked for.
-    if name == 'LoopClosureDetector':
-        from forestlpr_ros.loop_closure.detector import LoopClosureDetector
+    if name in _LAZY:
+        import importlib
 
-        return LoopClosureDetector
+        return getattr(importlib.import_module(f'{__name__}.{_LAZY[name]}'), name)
     raise AttributeError(name)
 
 
