@@ -16,17 +16,13 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from forestlpr_ros.errors import BadConfig
+from forestlpr_ros.schema import require
 
 Range = tuple[float, float]
 
 
-def _check(condition: bool, message: str) -> None:
-    if not condition:
-        raise BadConfig(message)
-
-
 def _check_range(value: Range, name: str, low: float = 0.0, high: float = float('inf')) -> None:
-    _check(
+    require(
         len(value) == 2 and low <= value[0] <= value[1] <= high,
         f'{name} must be (min, max) with {low} <= min <= max <= {high}, got {value!r}',
     )
@@ -51,15 +47,15 @@ class TerrainConfig:
     def __post_init__(self) -> None:
         self.relief_wavelength = tuple(self.relief_wavelength)
         self.roughness_wavelength = tuple(self.roughness_wavelength)
-        _check(
+        require(
             0.0 <= self.max_slope_deg <= 45.0,
             f'terrain.max_slope_deg must be in [0, 45], got {self.max_slope_deg!r}',
         )
         _check_range(self.relief_wavelength, 'terrain.relief_wavelength', 1.0)
         _check_range(self.roughness_wavelength, 'terrain.roughness_wavelength', 0.1)
-        _check(self.relief_modes >= 1, 'terrain.relief_modes must be >= 1')
-        _check(self.roughness_m >= 0 and self.micro_roughness_m >= 0, 'roughness must be >= 0')
-        _check(
+        require(self.relief_modes >= 1, 'terrain.relief_modes must be >= 1')
+        require(self.roughness_m >= 0 and self.micro_roughness_m >= 0, 'roughness must be >= 0')
+        require(
             0.1 <= self.resolution_m <= 5.0,
             f'terrain.resolution_m must be in [0.1, 5], got {self.resolution_m!r}',
         )
@@ -100,28 +96,28 @@ class TreeConfig:
         self.dbh_range = tuple(self.dbh_range)
         self.height_range = tuple(self.height_range)
         self.crown_base_fraction = tuple(self.crown_base_fraction)
-        _check(
+        require(
             0.0 <= self.density_per_ha <= 5000.0,
             f'trees.density_per_ha must be in [0, 5000], got {self.density_per_ha!r}',
         )
         _check_range(self.dbh_range, 'trees.dbh_range', 0.01, 3.0)
         _check_range(self.height_range, 'trees.height_range', 1.0, 100.0)
         _check_range(self.crown_base_fraction, 'trees.crown_base_fraction', 0.0, 0.95)
-        _check(self.dbh_median_m > 0, 'trees.dbh_median_m must be > 0')
-        _check(0.0 <= self.conifer_fraction <= 1.0, 'trees.conifer_fraction must be in [0, 1]')
-        _check(
+        require(self.dbh_median_m > 0, 'trees.dbh_median_m must be > 0')
+        require(0.0 <= self.conifer_fraction <= 1.0, 'trees.conifer_fraction must be in [0, 1]')
+        require(
             0.0 <= self.clumped_foliage_fraction <= 1.0,
             'trees.clumped_foliage_fraction must be in [0, 1]',
         )
-        _check(0.0 <= self.fork_probability <= 1.0, 'trees.fork_probability must be in [0, 1]')
-        _check(self.leaf_size_m > 0, 'trees.leaf_size_m must be > 0')
-        _check(self.foliage_density >= 0, 'trees.foliage_density must be >= 0')
-        _check(self.max_leaves_per_tree >= 0, 'trees.max_leaves_per_tree must be >= 0')
-        _check(
+        require(0.0 <= self.fork_probability <= 1.0, 'trees.fork_probability must be in [0, 1]')
+        require(self.leaf_size_m > 0, 'trees.leaf_size_m must be > 0')
+        require(self.foliage_density >= 0, 'trees.foliage_density must be >= 0')
+        require(self.max_leaves_per_tree >= 0, 'trees.max_leaves_per_tree must be >= 0')
+        require(
             3 <= self.stem_sides <= 32,
             f'trees.stem_sides must be in [3, 32], got {self.stem_sides!r}',
         )
-        _check(self.min_spacing_m >= 0, 'trees.min_spacing_m must be >= 0')
+        require(self.min_spacing_m >= 0, 'trees.min_spacing_m must be >= 0')
 
 
 @dataclass
@@ -174,14 +170,14 @@ class UnderstoryConfig:
             'rock_density_per_ha',
         ):
             value = getattr(self, name)
-            _check(
+            require(
                 0.0 <= value <= 200_000.0,
                 f'understory.{name} must be in [0, 200000], got {value!r}',
             )
-        _check(0.0 <= self.patchiness <= 1.0, 'understory.patchiness must be in [0, 1]')
-        _check(self.patch_wavelength_m > 0, 'understory.patch_wavelength_m must be > 0')
-        _check(1 <= self.grass_blades <= 32, 'understory.grass_blades must be in [1, 32]')
-        _check(self.shrub_leaf_size_m > 0, 'understory.shrub_leaf_size_m must be > 0')
+        require(0.0 <= self.patchiness <= 1.0, 'understory.patchiness must be in [0, 1]')
+        require(self.patch_wavelength_m > 0, 'understory.patch_wavelength_m must be > 0')
+        require(1 <= self.grass_blades <= 32, 'understory.grass_blades must be in [1, 32]')
+        require(self.shrub_leaf_size_m > 0, 'understory.shrub_leaf_size_m must be > 0')
 
 
 @dataclass
@@ -206,9 +202,9 @@ class ChangeConfig:
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            _check(value >= 0, f'change.{f.name} must be >= 0, got {value!r}')
-        _check(self.fallen_fraction <= 1.0, 'change.fallen_fraction must be <= 1')
-        _check(self.foliage_season_amplitude < 1.0, 'change.foliage_season_amplitude < 1')
+            require(value >= 0, f'change.{f.name} must be >= 0, got {value!r}')
+        require(self.fallen_fraction <= 1.0, 'change.fallen_fraction must be <= 1')
+        require(self.foliage_season_amplitude < 1.0, 'change.foliage_season_amplitude < 1')
 
 
 @dataclass
@@ -246,34 +242,36 @@ class LidarConfig:
     max_leaf_passes: int = 4
 
     def __post_init__(self) -> None:
-        _check(
+        require(
             0.0 <= self.occluder_width_deg <= 360.0,
             f'lidar.occluder_width_deg must be in [0, 360], got {self.occluder_width_deg!r}',
         )
-        _check(
+        require(
             0.0 <= self.leaf_transmission < 1.0,
             f'lidar.leaf_transmission must be in [0, 1), got {self.leaf_transmission!r}',
         )
-        _check(0 <= self.max_leaf_passes <= 16, 'lidar.max_leaf_passes must be in [0, 16]')
-        _check(1 <= self.beams <= 256, f'lidar.beams must be in [1, 256], got {self.beams!r}')
-        _check(
+        require(0 <= self.max_leaf_passes <= 16, 'lidar.max_leaf_passes must be in [0, 16]')
+        require(1 <= self.beams <= 256, f'lidar.beams must be in [1, 256], got {self.beams!r}')
+        require(
             -90.0 <= self.fov_min_deg <= self.fov_max_deg <= 90.0,
             f'lidar fov must satisfy -90 <= min <= max <= 90, got '
             f'({self.fov_min_deg!r}, {self.fov_max_deg!r})',
         )
-        _check(
+        require(
             10 <= self.columns <= 10_000,
             f'lidar.columns must be in [10, 10000], got {self.columns!r}',
         )
-        _check(0.5 <= self.rate_hz <= 100.0, f'lidar.rate_hz out of range: {self.rate_hz!r}')
-        _check(
+        require(0.5 <= self.rate_hz <= 100.0, f'lidar.rate_hz out of range: {self.rate_hz!r}')
+        require(
             0.0 <= self.min_range_m < self.max_range_m,
             'lidar.min_range_m must be >= 0 and < lidar.max_range_m',
         )
-        _check(self.range_noise_m >= 0, 'lidar.range_noise_m must be >= 0')
-        _check(0.0 <= self.dropout < 1.0, f'lidar.dropout must be in [0, 1), got {self.dropout!r}')
-        _check(0.0 <= self.grazing_dropout <= 1.0, 'lidar.grazing_dropout must be in [0, 1]')
-        _check(
+        require(self.range_noise_m >= 0, 'lidar.range_noise_m must be >= 0')
+        require(
+            0.0 <= self.dropout < 1.0, f'lidar.dropout must be in [0, 1), got {self.dropout!r}'
+        )
+        require(0.0 <= self.grazing_dropout <= 1.0, 'lidar.grazing_dropout must be in [0, 1]')
+        require(
             0.0 <= self.blind_width_deg < 360.0,
             f'lidar.blind_width_deg must be in [0, 360), got {self.blind_width_deg!r}',
         )
@@ -306,15 +304,15 @@ class MountConfig:
     spin_rate_hz: float = 0.0
 
     def __post_init__(self) -> None:
-        _check(0.0 <= self.spin_rate_hz <= 10.0, 'mount.spin_rate_hz must be in [0, 10]')
-        _check(0.05 <= self.height_m <= 10.0, f'mount.height_m out of range: {self.height_m!r}')
-        _check(-90.0 <= self.tilt_deg <= 90.0, f'mount.tilt_deg out of range: {self.tilt_deg!r}')
-        _check(0.0 <= self.follow_terrain <= 1.0, 'mount.follow_terrain must be in [0, 1]')
-        _check(self.motion_frequency_hz > 0, 'mount.motion_frequency_hz must be > 0')
+        require(0.0 <= self.spin_rate_hz <= 10.0, 'mount.spin_rate_hz must be in [0, 10]')
+        require(0.05 <= self.height_m <= 10.0, f'mount.height_m out of range: {self.height_m!r}')
+        require(-90.0 <= self.tilt_deg <= 90.0, f'mount.tilt_deg out of range: {self.tilt_deg!r}')
+        require(0.0 <= self.follow_terrain <= 1.0, 'mount.follow_terrain must be in [0, 1]')
+        require(self.motion_frequency_hz > 0, 'mount.motion_frequency_hz must be > 0')
         for name in ('roll_amp_deg', 'pitch_amp_deg', 'yaw_amp_deg', 'wander_amp_deg'):
             value = getattr(self, name)
-            _check(0.0 <= value <= 30.0, f'mount.{name} must be in [0, 30], got {value!r}')
-        _check(0.0 <= self.heave_amp_m <= 0.5, 'mount.heave_amp_m must be in [0, 0.5]')
+            require(0.0 <= value <= 30.0, f'mount.{name} must be in [0, 30], got {value!r}')
+        require(0.0 <= self.heave_amp_m <= 0.5, 'mount.heave_amp_m must be in [0, 0.5]')
 
 
 @dataclass
@@ -340,22 +338,22 @@ class RouteConfig:
 
     def __post_init__(self) -> None:
         self.plan = tuple(self.plan)
-        _check(
+        require(
             len(self.plan) >= 1
             and all(item in ('base', 'reverse', 'alternative') for item in self.plan),
             f"route.plan items must be 'base', 'reverse' or 'alternative', got {self.plan!r}",
         )
-        _check(
+        require(
             0.1 <= self.speed_mps <= 5.0,
             f'route.speed_mps must be in [0.1, 5]: {self.speed_mps!r}',
         )
-        _check(0.0 <= self.speed_variation < 0.8, 'route.speed_variation must be in [0, 0.8)')
-        _check(
+        require(0.0 <= self.speed_variation < 0.8, 'route.speed_variation must be in [0, 0.8)')
+        require(
             5.0 <= self.min_extent_m <= self.max_extent_m,
             'route extents must satisfy 5 <= min_extent_m <= max_extent_m',
         )
-        _check(self.corner_radius_m >= 0, 'route.corner_radius_m must be >= 0')
-        _check(self.clearance_m >= 0, 'route.clearance_m must be >= 0')
+        require(self.corner_radius_m >= 0, 'route.corner_radius_m must be >= 0')
+        require(self.clearance_m >= 0, 'route.clearance_m must be >= 0')
 
 
 @dataclass
@@ -378,14 +376,14 @@ class SubmapConfig:
     drift_yaw_dps: float = 0.0
 
     def __post_init__(self) -> None:
-        _check(0.0 < self.window_s <= 10.0, f'submap.window_s out of range: {self.window_s!r}')
-        _check(self.keyframe_spacing_m > 0, 'submap.keyframe_spacing_m must be > 0')
-        _check(
+        require(0.0 < self.window_s <= 10.0, f'submap.window_s out of range: {self.window_s!r}')
+        require(self.keyframe_spacing_m > 0, 'submap.keyframe_spacing_m must be > 0')
+        require(
             1.0 <= self.crop_radius_m <= 100.0,
             f'submap.crop_radius_m must be in [1, 100], got {self.crop_radius_m!r}',
         )
-        _check(self.voxel_size_m >= 0, 'submap.voxel_size_m must be >= 0')
-        _check(self.drift_mps >= 0 and self.drift_yaw_dps >= 0, 'submap drift must be >= 0')
+        require(self.voxel_size_m >= 0, 'submap.voxel_size_m must be >= 0')
+        require(self.drift_mps >= 0 and self.drift_yaw_dps >= 0, 'submap drift must be >= 0')
 
 
 @dataclass
@@ -403,13 +401,13 @@ class SceneConfig:
     scans_per_cast: int = 10
 
     def __post_init__(self) -> None:
-        _check(
+        require(
             4.0 <= self.tile_size_m <= 100.0,
             f'scene.tile_size_m must be in [4, 100], got {self.tile_size_m!r}',
         )
-        _check(self.reuse_distance_m >= 0.5, 'scene.reuse_distance_m must be >= 0.5')
-        _check(self.cache_tiles >= 16, 'scene.cache_tiles must be >= 16')
-        _check(self.scans_per_cast >= 1, 'scene.scans_per_cast must be >= 1')
+        require(self.reuse_distance_m >= 0.5, 'scene.reuse_distance_m must be >= 0.5')
+        require(self.cache_tiles >= 16, 'scene.cache_tiles must be >= 16')
+        require(self.scans_per_cast >= 1, 'scene.scans_per_cast must be >= 1')
 
 
 @dataclass
@@ -434,11 +432,11 @@ class SimConfig:
 
     def __post_init__(self) -> None:
         self.months = tuple(float(m) for m in self.months)
-        _check(
+        require(
             len(self.months) >= 1 and all(m >= 0 for m in self.months),
             f'months must be a non-empty list of values >= 0, got {self.months!r}',
         )
-        _check(
+        require(
             self.name.replace('_', '').replace('-', '').isalnum(),
             f'name must be a plain identifier (it names a folder), got {self.name!r}',
         )
