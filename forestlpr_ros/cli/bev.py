@@ -1,4 +1,9 @@
-"""`forestlpr bev CLOUD --out slices.png [--npy slices.npy]`: a submap's BEV density slices."""
+"""`forestlpr bev CLOUD --out slices.png [--npy slices.npy]`: a submap's BEV density slices.
+
+Preprocess one point cloud (.pcd or float32 .bin in the sensor frame: denoise, CSF ground,
+height above ground, 1-6 m band) and write its BEV density slices side by side as a PNG
+(forward +x up, left +y on the left).
+"""
 
 from __future__ import annotations
 
@@ -7,24 +12,15 @@ from pathlib import Path
 
 from forestlpr_ros.cli.common import add_config_options, config_from_args
 
+SUMMARY = "write a point cloud's BEV density slices as a picture (and .npy)"
+
 EPILOG = """examples:
   forestlpr bev submap.pcd --out slices.png
   forestlpr bev 000123.bin --out slices.png --npy slices.npy --set bev.num_slices=4
 """
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
-        'bev',
-        help="write a point cloud's BEV density slices as a picture (and .npy)",
-        description=(
-            'Preprocess one point cloud (.pcd or float32 .bin in the sensor frame: denoise, '
-            'CSF ground, height above ground, 1-6 m band) and write its BEV density slices '
-            'side by side as a PNG (forward +x up, left +y on the left).'
-        ),
-        epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('cloud', metavar='CLOUD', help='point cloud file (.pcd or .bin)')
     parser.add_argument('--out', required=True, metavar='PNG', help='picture to write')
     parser.add_argument(
@@ -58,16 +54,16 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from forestlpr_ros.bev import bev_counts, density_images
+    from forestlpr_ros.bev import bev_counts
     from forestlpr_ros.bev.plot import save_slices_png, slice_labels
+    from forestlpr_ros.frontend import Frontend
     from forestlpr_ros.io.atomic import atomic_write_bytes
-    from forestlpr_ros.preprocessing import Preprocessor
 
     config = config_from_args(args)
     points = read_cloud(args.cloud)
-    result = Preprocessor(config.preprocess).run(points)
+    seen = Frontend(config).run(points)
+    result, slices = seen.result, seen.slices
     counts = bev_counts(result.points, config.bev)
-    slices = density_images(counts)
     title = (
         f'{Path(args.cloud).name}: {len(points)} points, {len(result.ground)} ground, '
         f'{len(result.points)} in the band'

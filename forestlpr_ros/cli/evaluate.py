@@ -13,6 +13,8 @@ from forestlpr_ros.cli.common import add_config_options, config_from_args, print
 
 DEFAULT_METHODS = 'forestlpr,scancontext,scancontext_star,mapclosures'
 
+SUMMARY = 'score ForestLPR, Scan Context and MapClosures under the Wild-Places protocol'
+
 EPILOG = """examples:
   forestlpr evaluate --dataset data/wildplaces --sequences V-03,V-04 --out results/eval
   forestlpr evaluate --dataset data/sim --time-window-s 100 --methods forestlpr,scancontext --json
@@ -43,14 +45,7 @@ is cheap. --out receives report.md, results.json, config.yaml, raw/ and plots/.
 """
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
-        'evaluate',
-        help='score ForestLPR, Scan Context and MapClosures under the Wild-Places protocol',
-        description=__doc__,
-        epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         '--dataset',
         required=True,

@@ -1,8 +1,15 @@
-"""`forestlpr simulate`: write a synthetic forest LiDAR dataset (Wild-Places layout, bags)."""
+"""`forestlpr simulate`: write a synthetic forest LiDAR dataset (Wild-Places layout, bags).
+
+Scan procedural forests with a simulated VLP-16 along routes that revisit places, accumulate
+1 s windows into 60 m submaps and write them in the Wild-Places layout
+<out>/<env>/<seq>/Clouds/<stamp_ns>.pcd + poses.csv.
+"""
 
 from __future__ import annotations
 
 import argparse
+
+SUMMARY = 'simulate a forest LiDAR dataset (submaps, poses, bags)'
 
 EPILOG = """examples:
   forestlpr simulate --preset anymal --sequences 2 --submaps 300 --seed 7 --out data/sim
@@ -25,20 +32,9 @@ column and nothing is written. The same arguments always write the same bytes.
 """
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     from forestlpr_ros.sim.config import PRESETS
 
-    parser = subparsers.add_parser(
-        'simulate',
-        help='simulate a forest LiDAR dataset (submaps, poses, bags)',
-        description=(
-            'Scan procedural forests with a simulated VLP-16 along routes that revisit places, '
-            'accumulate 1 s windows into 60 m submaps and write them in the Wild-Places layout '
-            '<out>/<env>/<seq>/Clouds/<stamp_ns>.pcd + poses.csv.'
-        ),
-        epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
     parser.add_argument('--preset', choices=sorted(PRESETS), default='anymal', help='environment')
     parser.add_argument('--sequences', type=int, default=2, help='sequences (default 2)')
     parser.add_argument(

@@ -12,6 +12,8 @@ from pathlib import Path
 
 from forestlpr_ros.cli.common import add_config_options, print_json
 
+SUMMARY = 'train the ForestLPR model (two stages, triplet loss, hard negatives)'
+
 EPILOG = """examples:
   forestlpr train --dataset data/train --val-dataset data/val \\
       --out results/train_cpu --preset cpu --stage1-steps 400 --stage2-steps 200
@@ -69,14 +71,7 @@ def default_cache_dir() -> Path:
     return Path(base) / 'forestlpr_ros' / 'bev'
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
-        'train',
-        help='train the ForestLPR model (two stages, triplet loss, hard negatives)',
-        description=__doc__,
-        epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         '--dataset',
         required=True,
