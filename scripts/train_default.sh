@@ -51,7 +51,10 @@ CAMPAIGN_SEQUENCES=${CAMPAIGN_SEQUENCES:-3}
 CAMPAIGN_SUBMAPS=${CAMPAIGN_SUBMAPS:-100}
 LEVER_STEPS=${LEVER_STEPS:-150}
 CAMPAIGN_STAGE1_STEPS=${CAMPAIGN_STAGE1_STEPS:-600}
-CAMPAIGN_STAGE2_STEPS=${CAMPAIGN_STAGE2_STEPS:-400}
+# stage 2 (multi-BEV) lost to the single model in both session-1 tries, and best.pt is taken
+# from the last stage only: 0 keeps the campaign on the single model (best.pt of stage 1);
+# a later resume with CAMPAIGN_STAGE2_STEPS > 0 continues it into stage 2.
+CAMPAIGN_STAGE2_STEPS=${CAMPAIGN_STAGE2_STEPS:-0}
 STEP=${1:-all}
 
 simulate() {  # preset seed sequences submaps out  (writes <out>/<preset>/<seq>/...)
@@ -157,10 +160,11 @@ levers() {  # LEVER_ORDER picks some (two invocations may run side by side)
   cat results/levers.md
 }
 
-# The campaign recipe (the levers that moved the curve): multi-similarity over 20 places x 2
-# views, BEV augmentation, the convolutional stem; both stages; on every finished world.
+# The campaign recipe (the levers that moved the curve in session 1): multi-similarity over
+# 20 places x 2 views, BEV augmentation, DeiT's patch embedding (the convolutional stem hurt:
+# held-out intra R@1 25 vs 39); on every finished world.
 CAMPAIGN_HP=(--loss multi_similarity --batch-size 20 --stage2-batch-size 8 --views-per-place 2
-  "${AUGMENT[@]}" --set model.stem=conv
+  "${AUGMENT[@]}"
   --lr-stage1 1e-4 --lr-stage2 5e-5 --positive-iou 0.5 --voxel-size 2.0
   --train-set positive_search_radius=5.0 --negative-distance 25
   --mining-refresh-steps 50 --train-set mining_max_samples=400
