@@ -178,8 +178,9 @@ class ModelConfig:
 
     variant: Literal['paper', 'single', 'concat', 'maxpool', 'no_interaction'] = 'paper'
     # 'patch': DeiT's patch embedding (the paper's); 'conv': a small convolutional stem with
-    # the same token grid (forestlpr_ros.model.network.ConvStem)
-    stem: Literal['patch', 'conv'] = 'patch'
+    # the same token grid (forestlpr_ros.model.network.ConvStem); 'polar': tokens on rings x
+    # sectors, positions by ring and circular sector offset: yaw-invariant (PolarStem)
+    stem: Literal['patch', 'conv', 'polar'] = 'patch'
     image_size: int = 480
     patch_size: int = 16
     embed_dim: int = 384
@@ -201,7 +202,8 @@ class ModelConfig:
             'model.embed_dim must be a multiple of model.num_heads',
         )
         _check(
-            self.stem in ('patch', 'conv'), f"model.stem must be 'patch' or 'conv': {self.stem!r}"
+            self.stem in ('patch', 'conv', 'polar'),
+            f"model.stem must be 'patch', 'conv' or 'polar': {self.stem!r}",
         )
         _check(len(self.levels) >= 1, 'model.levels must name at least one layer')
         _check(

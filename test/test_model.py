@@ -279,3 +279,88 @@ def test_presets_keep_the_patch_embedding_and_a_wrong_stem_is_refused():
     assert model_preset('paper').stem == 'patch' and model_preset('cpu').stem == 'patch'
     with pytest.raises(BadConfig, match='model.stem'):
         tiny(stem='resnet')
+
+
+# the polar stem: yaw invariance by construction
+
+
+@pytest.mark.parametrize('variant', ['paper', 'single'])
+def test_polar_stem_descriptor_is_unchanged_by_a_quarter_turn(variant):
+    """A 90-degree turn of the BEV is a whole number of sectors: the descriptor is the same,
+    where DeiT's patch embedding gives another one."""
+    polar = build_model(tiny(variant, stem='polar'), 5, seed=0).eval()  # 4 x 4 tokens
+    patch = build_model(tiny(variant), 5, seed=0).eval()
+    slices = bev_batch(2, 5, 32)
+    turned = torch.rot90(slices, 1, dims=(2, 3))
+    with torch.no_grad():
+        for model in (polar, patch):  # trained-looking, not the zero initial attention bias
+            if model.azimuth_bias is not None:
+                model.azimuth_bias.azimuth.normal_(0.0, 1.0)
+                model.azimuth_bias.ring.normal_(0.0, 1.0)
+        torch.testing.assert_close(polar(turned), polar(slices), rtol=0, atol=2e-5)
+        assert (patch(turned) - patch(slices)).abs().max() > 1e-3
+
+
+def test_polar_image_rows_are_rings_and_a_turn_shifts_its_columns():
+    from forestlpr_ros.model.network import PolarStem
+
+    stem = PolarStem(1, 8, image_size=40, patch_size=8)
+    image = torch.zeros(1, 1, 40, 40)
+    image[0, 0, 20, 38] = 1.0  # one cell 18.5 cells right of the centre: the outer ring
+    polar = stem.polar(image)[0, 0]
+    rings = polar.sum(dim=1)
+    assert polar.shape == (40, 40) and rings.argmax() in (36, 37)  # radius 18.5 / 20
+    assert rings[:34].abs().max() < 1e-6  # the cell shows up on its own ring only
+    turned = stem.polar(torch.rot90(image, 1, dims=(2, 3)))[0, 0]
+    shift = int(torch.argmax(turned.sum(0))) - int(torch.argmax(polar.sum(0)))
+    assert shift % 10 == 0 and shift % 40 != 0  # a quarter of the 40 bearings
+    torch.testing.assert_close(turned, torch.roll(polar, shift, dims=1), rtol=0, atol=1e-6)
+
+
+def test_polar_stem_samples_every_cell_of_the_outer_ring():
+    """Averaging several samples per bearing: no cell falls between two columns."""
+    from forestlpr_ros.model.network import PolarStem
+
+    stem = PolarStem(1, 8, image_size=120, patch_size=10)
+    centre = 59.5
+    for degrees in range(0, 360, 7):
+        image = torch.zeros(1, 1, 120, 120)
+        x = int(round(centre + 28.0 * math.cos(math.radians(degrees))))
+        y = int(round(centre + 28.0 * math.sin(math.radians(degrees))))
+        image[0, 0, y, x] = 1.0
+        assert stem.polar(image).sum() > 0.1, degrees
+
+
+def test_circular_azimuth_bias_depends_on_rings_and_sector_offset_only():
+    from forestlpr_ros.model.network import CircularAzimuthBias
+
+    bias_module = CircularAzimuthBias(num_heads=2, rings=3, sectors=4)
+    with torch.no_grad():
+        bias_module.azimuth.normal_()
+        bias_module.ring.normal_()
+    bias = bias_module(torch.float32)[0]
+    assert bias.shape == (2, 2 + 12, 2 + 12)
+    assert bias[:, :2].abs().max() == 0 and bias[:, :, :2].abs().max() == 0
+
+    def token(r, s):
+        return 2 + r * 4 + s % 4
+
+    for r, s, r2, s2 in [(0, 0, 1, 3), (2, 1, 0, 2), (1, 3, 1, 0)]:
+        for turn in range(4):
+            torch.testing.assert_close(
+                bias[:, token(r, s + turn), token(r2, s2 + turn)],
+                bias[:, token(r, s), token(r2, s2)],
+            )
+    assert not torch.allclose(bias[:, token(0, 0), token(0, 1)], bias[:, token(0, 0), token(0, 2)])
+
+
+def test_polar_stem_trains_every_parameter_and_survives_bf16_autocast():
+    model = build_model(tiny(stem='polar', image_size=48), 5, seed=0)
+    assert model.backbone.pos_embed.shape == (1, 1, 32)  # no position of its own per token
+    model(bev_batch(2, 5, 48)).sum().backward()
+    for name in ('backbone.patch_embed.proj.ring_pos_embed', 'azimuth_bias.azimuth'):
+        grad = dict(model.named_parameters())[name].grad
+        assert grad is not None and grad.abs().sum() > 0, name
+    with torch.no_grad(), torch.autocast('cpu', dtype=torch.bfloat16):
+        out = model.eval()(bev_batch(2, 5, 48))
+    assert torch.isfinite(out).all()

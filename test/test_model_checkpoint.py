@@ -1,5 +1,6 @@
 """Checkpoints: round trip, identity, rejected mismatched, wrong, truncated and corrupt files."""
 
+import dataclasses
 import json
 
 import pytest
@@ -217,3 +218,17 @@ def test_stored_config_is_read_without_torch(saved, tmp_path, config):
         env={'PYTHONPATH': repo, 'PATH': '/usr/bin:/bin'},
     )  # fmt: skip
     assert out.stdout.split() == [str(config.model.embed_dim), 'False'], out.stderr
+
+
+def test_polar_stem_round_trip(tmp_path):
+    """The polar stem's sampling grid and token indices are made on use, not stored: a
+    checkpoint loaded on the meta device computes what the saved model did."""
+    config = ForestLPRConfig(model=dataclasses.replace(TINY, stem='polar'))
+    model = build_model(config.model, config.bev.num_slices, seed=0).eval()
+    with torch.no_grad():
+        model.azimuth_bias.azimuth.normal_()
+    save_checkpoint(tmp_path / 'polar.pt', model, config)
+    loaded = load_checkpoint(tmp_path / 'polar.pt')
+    slices = torch.rand(2, 5, 40, 40)
+    with torch.no_grad():
+        assert torch.equal(loaded.model(slices), model(slices))

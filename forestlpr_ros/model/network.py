@@ -34,6 +34,17 @@ scratch far less data-hungry (Xiao et al., "Early convolutions help transformers
 better", NeurIPS 2021), the case of the ``cpu`` preset, which has no ImageNet weights to
 start from. Tokens, levels, interaction and aggregation are unchanged.
 
+``polar`` (:class:`PolarStem`) makes the descriptor invariant to yaw by construction, the
+way Scan Context is matched by its column shift: the Cartesian BEV is resampled on rings x
+sectors about the sensor, the patch embedding reads that polar image (one token per ring
+and sector), and positions are told by the ring only (a learned embedding per ring, added in
+the stem; the backbone's absolute position embedding becomes one vector shared by every
+token). Between tokens, attention gets a learned bias that depends only on the two rings and
+on the circular sector offset (:class:`CircularAzimuthBias`), so the network still knows
+which sectors are neighbours. A rotation by a whole number of sectors is then a cyclic
+shift of the tokens, which changes no token's ring, no pair's offset and no pooled value:
+the descriptor is unchanged. Rotations in between move content within a sector only.
+
 Variants (``config.variant``, paper Table 4 ablation):
 
 - ``paper``: the above.
@@ -54,6 +65,9 @@ Variants (``config.variant``, paper Table 4 ablation):
 """
 
 from __future__ import annotations
+
+import functools
+import math
 
 import torch
 import torch.nn.functional as F
@@ -149,6 +163,97 @@ class ConvStem(nn.Module):
         return self.layers(images)
 
 
+@functools.lru_cache(maxsize=8)
+def polar_sampling_grid(size: int, supersample: int, device: torch.device) -> torch.Tensor:
+    """``(1, size, size * supersample, 2)`` ``grid_sample`` coordinates: row ``i`` is the
+    ring at radius ``(i + 0.5) / size`` of the half width, column ``j`` the bearing
+    ``2 pi (j + 0.5) / (size * supersample)`` (x right, y down, as the BEV grid).
+
+    Made on first use per device, not held as a buffer: a checkpoint is loaded onto the meta
+    device and would leave a buffer unset; normal tensors even under ``inference_mode``, so
+    that a later training step may save them for backward."""
+    with torch.inference_mode(False):
+        radius = (torch.arange(size, dtype=torch.float64) + 0.5) / size
+        columns = size * supersample
+        bearing = 2.0 * math.pi * (torch.arange(columns, dtype=torch.float64) + 0.5) / columns
+        x = radius[:, None] * torch.cos(bearing)[None, :]
+        y = radius[:, None] * torch.sin(bearing)[None, :]
+        return torch.stack([x, y], dim=-1)[None].float().to(device)
+
+
+@functools.lru_cache(maxsize=8)
+def circular_token_indices(
+    rings: int, sectors: int, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Ring-major tokens ``(r, s)``: each token's ring ``(T,)`` and every pair's circular
+    sector offset ``(s' - s) mod S`` ``(T, T)`` (made once per device, as above)."""
+    with torch.inference_mode(False):
+        ring = torch.arange(rings).repeat_interleave(sectors)
+        sector = torch.arange(sectors).repeat(rings)
+        offset = (sector[None, :] - sector[:, None]) % sectors
+        return ring.to(device), offset.to(device)
+
+
+class PolarStem(nn.Module):
+    """``(M, 3, G, G)`` Cartesian images -> ``(M, C, G / p, G / p)`` ring x sector tokens.
+
+    The polar image has ``G`` rings (rows) and ``G`` bearings (columns) over the disc of the
+    grid's inscribed circle (the corners are dropped, as Scan Context drops them). Each
+    bearing averages ``supersample`` bilinear samples: at the outer ring one column spans
+    ``2 pi R / G`` (1.6 m for the 60 m grid), wider than a 0.5 m cell, and a stem between two
+    samples would otherwise vanish. A ``p x p`` stride-``p`` convolution (the patch
+    embedding's) makes the tokens, to which the ring embedding is added.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        embed_dim: int,
+        image_size: int,
+        patch_size: int,
+        supersample: int = 4,
+    ) -> None:
+        super().__init__()
+        self.supersample = supersample
+        self.proj = nn.Conv2d(in_channels, embed_dim, patch_size, stride=patch_size)
+        rings = image_size // patch_size
+        self.ring_pos_embed = nn.Parameter(torch.zeros(1, embed_dim, rings, 1))
+        nn.init.trunc_normal_(self.ring_pos_embed, std=0.02)
+        self.image_size = image_size
+
+    def polar(self, images: torch.Tensor) -> torch.Tensor:
+        """``(M, K, G, G)`` -> ``(M, K, G, G)``: rows rings, columns bearings."""
+        grid = polar_sampling_grid(self.image_size, self.supersample, images.device)
+        grid = grid.to(images.dtype).expand(images.shape[0], -1, -1, -1)
+        samples = F.grid_sample(
+            images, grid, mode='bilinear', padding_mode='border', align_corners=False
+        )
+        return F.avg_pool2d(samples, (1, self.supersample)) if self.supersample > 1 else samples
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.proj(self.polar(images)) + self.ring_pos_embed.to(images.dtype)
+
+
+class CircularAzimuthBias(nn.Module):
+    """The attention bias of the polar tokens: ``b[h, (r, s), (r', s')] = A[h, (s' - s) mod
+    S] + B[h, r, r']``, zero for pairs with a [class] or [distillation] token. Both tables
+    start at zero (attention then sees rings only). ``forward(dtype)`` -> ``(1, H, T, T)``
+    with ``T = 2 + R S``, the additive mask of ``scaled_dot_product_attention``."""
+
+    def __init__(self, num_heads: int, rings: int, sectors: int, prefix_tokens: int = 2) -> None:
+        super().__init__()
+        self.prefix_tokens = prefix_tokens
+        self.rings, self.sectors = rings, sectors
+        self.azimuth = nn.Parameter(torch.zeros(num_heads, sectors))
+        self.ring = nn.Parameter(torch.zeros(num_heads, rings, rings))
+
+    def forward(self, dtype: torch.dtype) -> torch.Tensor:
+        ring, offset = circular_token_indices(self.rings, self.sectors, self.azimuth.device)
+        patches = self.azimuth[:, offset] + self.ring[:, ring][:, :, ring]
+        bias = F.pad(patches, (self.prefix_tokens, 0, self.prefix_tokens, 0))
+        return bias[None].to(dtype)
+
+
 class ForestLPR(nn.Module):
     """BEV slices ``(B, S, H, W)`` float32 in [0, 1] -> descriptors ``(B, D)``, unit L2 norm.
 
@@ -189,6 +294,16 @@ class ForestLPR(nn.Module):
             self.backbone.patch_embed.proj = ConvStem(
                 BACKBONE_CHANNELS, config.embed_dim, config.patch_size
             )
+        self.azimuth_bias: CircularAzimuthBias | None = None
+        if config.stem == 'polar':
+            self.backbone.patch_embed.proj = PolarStem(
+                BACKBONE_CHANNELS, config.embed_dim, config.image_size, config.patch_size
+            )
+            # one position vector for every token: where a token is comes from the stem's
+            # ring embedding and the attention bias only
+            self.backbone.pos_embed = nn.Parameter(torch.zeros(1, 1, config.embed_dim))
+            side = config.image_size // config.patch_size
+            self.azimuth_bias = CircularAzimuthBias(config.num_heads, side, side)
         token_dim = config.embed_dim * len(self.levels)
         if config.variant in ('paper', 'no_interaction'):
             self.interaction: MultiBevInteraction | None = MultiBevInteraction(
@@ -238,6 +353,7 @@ class ForestLPR(nn.Module):
         """
         outputs = self.backbone.forward_intermediates(
             images,
+            attn_mask=self._attention_bias(images),
             indices=[level - 1 for level in self.levels],
             return_prefix_tokens=True,
             norm=True,
@@ -246,6 +362,14 @@ class ForestLPR(nn.Module):
             intermediates_only=True,
         )
         return torch.cat([torch.cat([prefix, patches], dim=1) for patches, prefix in outputs], -1)
+
+    def _attention_bias(self, images: torch.Tensor) -> torch.Tensor | None:
+        if self.azimuth_bias is None:
+            return None
+        dtype = images.dtype
+        if torch.is_autocast_enabled(images.device.type):
+            dtype = torch.get_autocast_dtype(images.device.type)
+        return self.azimuth_bias(dtype)
 
     def fuse(self, tokens: torch.Tensor) -> torch.Tensor:
         """Per-slice tokens ``(B, S, T, F)`` -> fused tokens ``(B, T, F)`` by the variant."""
