@@ -132,7 +132,7 @@ val_args() {
 
 # Levers, each a short stage-1 run on the shipped run's data (TRAIN_SEEDS) with the same
 # images per step (40): the paper's triplets (8 x (1 + 1 + 3)) against a loss over every
-# pair of 20 places x 2 views, then augmentation, then the convolutional stem.
+# pair of 20 places x 2 views, then augmentation, then the convolutional and the polar stems.
 LEVER_COMMON=(--stage2-steps 0 --lr-stage1 1e-4 --positive-iou 0.5 --voxel-size 2.0
   --train-set positive_search_radius=5.0 --negative-distance 25
   --mining-refresh-steps 50 --train-set mining_max_samples=400
@@ -146,6 +146,7 @@ declare -A LEVERS=(
   [infonce]="--loss infonce --batch-size 20 --views-per-place 2 --temperature 0.07"
   [multi_similarity_aug]="--loss multi_similarity --batch-size 20 --views-per-place 2 ${AUGMENT[*]}"
   [multi_similarity_aug_conv]="--loss multi_similarity --batch-size 20 --views-per-place 2 ${AUGMENT[*]} --set model.stem=conv"
+  [multi_similarity_aug_polar]="--loss multi_similarity --batch-size 20 --views-per-place 2 ${AUGMENT[*]} --set model.stem=polar"
 )
 LEVER_ORDER=${LEVER_ORDER:-"triplet multi_similarity infonce multi_similarity_aug multi_similarity_aug_conv"}
 
@@ -163,17 +164,19 @@ levers() {  # LEVER_ORDER picks some (two invocations may run side by side)
 # The campaign recipe (the levers that moved the curve in session 1): multi-similarity over
 # 20 places x 2 views, BEV augmentation, DeiT's patch embedding (the convolutional stem hurt:
 # held-out intra R@1 25 vs 39); on every finished world.
+CAMPAIGN_STEM=${CAMPAIGN_STEM:-patch}  # model.stem of the campaign's model
+CAMPAIGN_OUT=${CAMPAIGN_OUT:-$RUNS/campaign}
 CAMPAIGN_HP=(--loss multi_similarity --batch-size 20 --stage2-batch-size 8 --views-per-place 2
-  "${AUGMENT[@]}"
+  "${AUGMENT[@]}" --set model.stem="$CAMPAIGN_STEM"
   --lr-stage1 1e-4 --lr-stage2 5e-5 --positive-iou 0.5 --voxel-size 2.0
   --train-set positive_search_radius=5.0 --negative-distance 25
   --mining-refresh-steps 50 --train-set mining_max_samples=400
   --checkpoint-every 25 --steps-per-epoch 50 --val-time-window-s "$TIME_WINDOW_S"
-  --num-workers 1 --threads 2 --seed 0)
+  --num-workers 1 --threads "${CAMPAIGN_THREADS:-2}" --seed 0)
 
 campaign() {
   # shellcheck disable=SC2046
-  $FL train $(finished_worlds) $(val_args) --cache-dir "$CACHE" --out "$RUNS/campaign" \
+  $FL train $(finished_worlds) $(val_args) --cache-dir "$CACHE" --out "$CAMPAIGN_OUT" \
     --preset cpu --stage1-steps "$CAMPAIGN_STAGE1_STEPS" \
     --stage2-steps "$CAMPAIGN_STAGE2_STEPS" "${CAMPAIGN_HP[@]}" --resume --no-progress
 }
