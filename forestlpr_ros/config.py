@@ -185,7 +185,9 @@ class ModelConfig:
     """The ForestLPR network (paper preset by default; see forestlpr_ros.model.presets).
 
     ``stem='patch'``: DeiT's patch embedding (the paper's); ``'conv'``: a small
-    convolutional stem with the same token grid (forestlpr_ros.model.network.ConvStem).
+    convolutional stem with the same token grid (forestlpr_ros.model.network.ConvStem);
+    ``'polar'``: tokens on rings x sectors, positions by ring and circular sector offset, so
+    the descriptor is invariant to yaw (forestlpr_ros.model.network.PolarStem).
     """
 
     WHERE: ClassVar[str] = 'model'
@@ -193,8 +195,8 @@ class ModelConfig:
     variant: Literal['paper', 'single', 'concat', 'maxpool', 'no_interaction'] = setting(
         'paper', '', 'network variant (paper or an ablation)'
     )
-    stem: Literal['patch', 'conv'] = setting(
-        'patch', '', "token stem: DeiT's patch embedding or a small convolutional stem"
+    stem: Literal['patch', 'conv', 'polar'] = setting(
+        'patch', '', "token stem: DeiT's patch embedding, a convolutional stem or polar tokens"
     )
     image_size: int = setting(
         480, '[16, 4096]', 'network input size in pixels (slices are resized)'
