@@ -38,11 +38,11 @@ bev:
   size: 60.0
   resolution: 0.5
   z_min: 1.0
-  slice_height: 1.0
-  num_slices: 5
+  slice_height: 5.0
+  num_slices: 1
 model:
-  variant: paper
-  stem: patch
+  variant: single
+  stem: polar
   image_size: 120
   patch_size: 10
   embed_dim: 192
