@@ -77,11 +77,16 @@ def available_cores() -> int:
 
 
 def native_bf16() -> bool:
-    """True where oneDNN runs bfloat16 matmuls in hardware (AMX or AVX512-BF16)."""
+    """True where the CPU runs bfloat16 matmuls in hardware (AVX512-BF16 or AMX).
+
+    Not oneDNN's ``_is_mkldnn_bf16_supported``: that is true on every AVX-512 CPU, where
+    oneDNN emulates bf16 (a Skylake Xeon without AVX512-BF16 ran the bf16 model 2x slower
+    than fp32).
+    """
     try:
-        return bool(
-            torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
-        )
+        if not torch.backends.mkldnn.is_available():
+            return False
+        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
     except (AttributeError, RuntimeError):
         return False
 
