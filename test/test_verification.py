@@ -10,7 +10,10 @@ from forestlpr_ros.config import VerificationConfig
 from forestlpr_ros.loop_closure.verification import (
     GeometricVerifier,
     SubmapGeometry,
+    _best_correlations,
     _correlate,
+    _correlation_length,
+    _highpass,
     band_cells,
     rotated_band_images,
     voxel_downsample,
@@ -172,6 +175,32 @@ def test_correlation_finds_a_known_shift_with_sub_cell_accuracy():
     scores, shifts = _correlate(query, target, 20)
     np.testing.assert_allclose(shifts[0] * 0.5, [3.0, -2.0], atol=0.26)
     assert scores[0] > 0.9
+
+
+def test_best_correlations_equal_the_whole_inverse_fft_at_the_searched_shifts():
+    """The re-ranking transforms back only the shifts it searches; the scores must be those
+    of the plain double-precision FFT correlation, max over every angle and shift."""
+    rng = np.random.default_rng(3)
+    angles, targets, n, max_shift, sigma = 12, 5, 40, 4, 2.0
+    sparse = (rng.random((angles + targets, n, n)) < 0.06) * rng.random((angles + targets, n, n))
+    rotated, target = sparse[:angles], sparse[angles:]
+    length = _correlation_length(n, max_shift)
+    highpass = _highpass(length, sigma).astype(np.float64)
+    query_spectra = np.conj(np.fft.rfft2(rotated, s=(length, length)) * highpass)
+    target_spectra = np.fft.rfft2(target, s=(length, length)) * highpass
+    shifts = np.arange(-max_shift, max_shift + 1) % length
+    expected = []
+    for spectrum in target_spectra:
+        corr = np.fft.irfft2(spectrum[None] * query_spectra, s=(length, length))
+        window = corr[:, shifts][:, :, shifts].reshape(angles, -1)
+        q_norm = np.sqrt(
+            np.fft.irfft2(query_spectra * np.conj(query_spectra), s=(length, length))[:, 0, 0]
+        )
+        t_norm = np.sqrt(np.fft.irfft2(spectrum * np.conj(spectrum), s=(length, length))[0, 0])
+        expected.append((window.max(axis=1) / (q_norm * t_norm)).max())
+    scores = _best_correlations(rotated.astype(np.float32), target.astype(np.float32), 4, sigma)
+    np.testing.assert_allclose(scores, expected, atol=1e-5)
+    assert np.ptp(scores) > 1e-3  # distinct targets, distinct scores: the test can fail
 
 
 def test_voxel_downsample_and_band_cells_average_their_points():

@@ -76,7 +76,7 @@ from forestlpr_ros.ros.node_plumbing import (
     submap_points,
 )
 
-STAGES = ('preprocess', 'bev', 'model', 'search', 'verify', 'total')
+STAGES = ('preprocess', 'bev', 'model', 'geometry', 'search', 'rerank', 'verify', 'total')
 
 
 # ---------------------------------------------------------------------------------------------
