@@ -100,6 +100,7 @@ verification:
   max_offset: 3.0
   min_contrast: 0.015
   highpass_m: 2.0
+  registration: yaw
 node:
   submap_topic: submap
   odom_topic: ''

@@ -357,6 +357,10 @@ class VerificationConfig:
     scale (other places ~0.05-0.1). ``min_contrast``: an accepted pose must pair at least
     this share of band points more than the best pose 10 degrees or 1 m off it does (a right
     alignment is a peak of the fitness; dense clutter pairs points under any nearby pose).
+    ``registration``: ``'yaw'`` rotates about z only (x, y, z and yaw are estimated): the
+    pipeline's submaps are level (the ground segmentation assumes z up), and a free roll
+    and pitch tilted the estimate by 2-5 degrees in dense understorey (karawatha, where the
+    true relative rotation is a yaw); ``'full'`` estimates roll and pitch too.
     Every field may change while the node runs.
     """
 
@@ -423,6 +427,9 @@ class VerificationConfig:
     )
     highpass_m: float = live_setting(
         2.0, '[0, inf)', 'sigma of the blur removed from band images before correlation (m)'
+    )
+    registration: Literal['yaw', 'full'] = live_setting(
+        'yaw', '', 'ICP rotation: about z only (level submaps) or roll, pitch and yaw'
     )
 
     def __post_init__(self) -> None:

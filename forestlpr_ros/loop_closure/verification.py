@@ -590,6 +590,7 @@ class GeometricVerifier:
         config = self.config
         tree, target = self._tree(query), query.points[:, :3].astype(np.float64)
         source = self._icp_source(match)
+        yaw_only = config.registration == 'yaw'
         query_T_match = np.linalg.inv(initial)
         for distance in (config.icp_max_distance, config.icp_max_distance / 2):
             previous = np.inf
@@ -599,7 +600,8 @@ class GeometricVerifier:
                 paired = np.isfinite(gap)
                 if paired.sum() < 6:
                     return np.linalg.inv(query_T_match)
-                query_T_match = _rigid_fit(moved[paired], target[nearest[paired]]) @ query_T_match
+                step = _rigid_fit(moved[paired], target[nearest[paired]], yaw_only=yaw_only)
+                query_T_match = step @ query_T_match
                 error = float(np.sqrt(np.mean(gap[paired] ** 2)))
                 if abs(previous - error) <= ICP_TOLERANCE * max(error, 1e-9):
                     break
@@ -708,10 +710,17 @@ class GeometricVerifier:
         return fitness, rmse, 0.5 * (covariance + covariance.T)
 
 
-def _rigid_fit(source: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """(4,4) rigid transform minimising sum |R s + t - q|^2 over paired rows (Kabsch)."""
+def _rigid_fit(source: np.ndarray, target: np.ndarray, *, yaw_only: bool = False) -> np.ndarray:
+    """(4,4) rigid transform minimising sum |R s + t - q|^2 over paired rows (Kabsch);
+    ``yaw_only``: R a rotation about z (level submaps: roll and pitch stay 0)."""
     source_mean, target_mean = source.mean(axis=0), target.mean(axis=0)
     cross = (source - source_mean).T @ (target - target_mean)
+    if yaw_only:
+        yaw = np.arctan2(cross[0, 1] - cross[1, 0], cross[0, 0] + cross[1, 1])
+        out = np.eye(4)
+        out[:3, :3] = _yaw_matrix(yaw)
+        out[:3, 3] = target_mean - out[:3, :3] @ source_mean
+        return out
     u, _, vt = np.linalg.svd(cross)
     flip = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
     rotation = vt.T @ flip @ u.T
