@@ -174,11 +174,18 @@ CAMPAIGN_HP=(--loss multi_similarity --batch-size 20 --stage2-batch-size 8 --vie
   --checkpoint-every 25 --steps-per-epoch 50 --val-time-window-s "$TIME_WINDOW_S"
   --num-workers 1 --threads "${CAMPAIGN_THREADS:-2}" --seed 0)
 
+# CAMPAIGN_INIT=FILE starts a new run folder from a checkpoint (e.g. the shipped weights:
+# a run of an earlier session whose state is gone continues from what was shipped).
+CAMPAIGN_INIT=${CAMPAIGN_INIT:-}
+
 campaign() {
+  local init=()
+  if [ -n "$CAMPAIGN_INIT" ]; then init=(--init-from "$CAMPAIGN_INIT"); fi
   # shellcheck disable=SC2046
   $FL train $(finished_worlds) $(val_args) --cache-dir "$CACHE" --out "$CAMPAIGN_OUT" \
     --preset cpu --stage1-steps "$CAMPAIGN_STAGE1_STEPS" \
-    --stage2-steps "$CAMPAIGN_STAGE2_STEPS" "${CAMPAIGN_HP[@]}" --resume --no-progress
+    --stage2-steps "$CAMPAIGN_STAGE2_STEPS" "${CAMPAIGN_HP[@]}" "${init[@]}" --resume \
+    --no-progress
 }
 
 train() {

@@ -13,8 +13,9 @@ here in the match's frame, this sure". Three steps, coarse to fine:
    submaps share would otherwise line any place up with any other.
 2. 3D registration: point-to-point ICP of a sample of the match's voxel-downsampled points
    onto the query's, started from step 1 (two passes, the second with half the
-   correspondence distance). Band points fix x, y and yaw; ground points (when given) fix z,
-   roll and pitch. The query's side (its rotated coarse images, its KD-tree) is built once
+   correspondence distance). Band points fix x, y and yaw; ground points (when given) fix z
+   (and roll and pitch with ``registration='full'``; the default ``'yaw'`` keeps the level
+   submaps level). The query's side (its rotated coarse images, its KD-tree) is built once
    and serves every candidate of that query; a candidate costs its own images and ICP
    iterations only, and no surface normals are estimated for the whole cloud.
 3. quality: fitness (fraction of the match's band points with a query point within
