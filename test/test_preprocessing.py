@@ -346,3 +346,46 @@ def test_terrain_grid_fft_sums_equal_the_formula_on_ground_bins():
     np.testing.assert_allclose(got[near], expected[near], atol=1e-9)
     # Centres beyond R grow the radius (up to 10 m): valid, and within the ground's range.
     assert valid.all() and (np.abs(got[~near]) < 1.0).all() and (~near).sum() > 100
+
+
+def test_terrain_grid_far_centres_equal_the_kd_tree_formula_on_ground_bins():
+    """Centres with no ground within R: the ring sums equal the KD-tree radius growth."""
+    from forestlpr_ros.preprocessing.height import (
+        GROUND_BINS_PER_CELL,
+        _fine_ground_grid,
+        _grid_elevation,
+    )
+
+    rng = np.random.default_rng(11)
+    # Two ground patches with a gap between them, and a grid reaching well beyond both.
+    ground = np.concatenate(
+        [
+            np.column_stack([rng.uniform(-6, -2, (400, 2)), rng.normal(0.5, 0.3, 400)]),
+            np.column_stack([rng.uniform(5, 7, (150, 2)), rng.normal(-0.4, 0.2, 150)]),
+        ]
+    )
+    config = HeightConfig()
+    origin, shape = (-40, -40), (80, 80)  # centres from -19.75 m to 19.75 m
+    needed = np.ones(shape, dtype=bool)
+    grid, valid = _grid_elevation(ground, origin, shape, needed, config)
+    step = config.terrain_cell / GROUND_BINS_PER_CELL
+    mass, z_sum = _fine_ground_grid(ground, origin, shape, step)
+    bin_j, bin_i = np.nonzero(mass)
+    bins = np.column_stack(
+        [
+            (bin_i + origin[0] * GROUND_BINS_PER_CELL + 0.5) * step,
+            (bin_j + origin[1] * GROUND_BINS_PER_CELL + 0.5) * step,
+            z_sum[bin_j, bin_i] / mass[bin_j, bin_i],
+        ]
+    )
+    centre = (np.arange(80) - 40 + 0.5) * 0.5
+    cx, cy = np.meshgrid(centre, centre)
+    centres = np.column_stack([cx.ravel(), cy.ravel()])
+    nearest, _ = cKDTree(bins[:, :2]).query(centres)
+    far = nearest >= config.radius
+    expected, expected_valid = ground_elevation(centres[far], bins, config, mass[bin_j, bin_i])
+    assert far.sum() > 1000 and expected_valid.any() and not expected_valid.all()
+    np.testing.assert_array_equal(valid.ravel()[far] > 0, expected_valid)
+    np.testing.assert_allclose(
+        grid.ravel()[far][expected_valid], expected[expected_valid], atol=1e-9
+    )

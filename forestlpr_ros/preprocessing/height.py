@@ -29,6 +29,8 @@ Two methods, both returning ``(h, valid)`` with h (M,) float64 metres and valid 
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from forestlpr_ros.config import HeightConfig
@@ -156,7 +158,10 @@ def heights_terrain(
         max(int(i.max()) + 2, int(gi.max()) + reach + 1) - i0,
     )
     cols = shape[1]
-    flat = (j - j0).astype(np.intp) * cols + (i - i0).astype(np.intp)
+    if shape[0] * cols < 2**24:  # whole numbers below 2^24: float32 arithmetic is exact
+        flat = ((j - np.float32(j0)) * np.float32(cols) + (i - np.float32(i0))).astype(np.intp)
+    else:
+        flat = (j - j0).astype(np.intp) * cols + (i - i0).astype(np.intp)
     # Centres some point's stencil (its cell's lower-left centre and the three beyond) uses.
     needed = np.zeros(shape, dtype=bool)
     needed.ravel()[flat] = True
@@ -164,7 +169,7 @@ def heights_terrain(
     needed[1:, :] |= needed[:-1, :]
     grid, grid_valid = _grid_elevation(ground, (i0, j0), shape, needed, config)
     grid = grid.astype(np.float32).ravel()
-    h = points[:, 2].astype(np.float32) - _bilinear(grid, flat, cols, tx, ty)
+    h = points[:, 2].astype(np.float32) - _bilinear(_stencils(grid, cols), flat, tx, ty)
     valid = np.ones(len(points), dtype=bool)
     # Where a stencil has centres without ground, renormalise over the centres that have it.
     if not grid_valid[needed].all():
@@ -177,9 +182,9 @@ def heights_terrain(
         )
         partial = np.flatnonzero(~full.ravel()[flat])
         sub = flat[partial]
-        numerator = _bilinear(grid, sub, cols, tx[partial], ty[partial])
+        numerator = _bilinear(_stencils(grid, cols), sub, tx[partial], ty[partial])
         weights = grid_valid.astype(np.float32).ravel()
-        denominator = _bilinear(weights, sub, cols, tx[partial], ty[partial])
+        denominator = _bilinear(_stencils(weights, cols), sub, tx[partial], ty[partial])
         ok = denominator > 1e-6
         h[partial] = np.where(
             ok, points[partial, 2] - numerator / np.where(ok, denominator, 1), np.nan
@@ -188,14 +193,28 @@ def heights_terrain(
     return h, valid
 
 
+def _stencils(values: np.ndarray, cols: int) -> np.ndarray:
+    """(H*W, 4) the values at a cell's four centres (v00, v10, v01, v11) of a flat (H, W) grid.
+
+    One gather of a 16-byte row per point instead of four scattered ones (the grid is small,
+    the points are many). Rows past the grid's end (never used by a point) hold zeros.
+    """
+    size = len(values)
+    padded = np.zeros(size + cols + 1, dtype=values.dtype)
+    padded[:size] = values
+    stencils = np.empty((size, 4), dtype=values.dtype)
+    stencils[:, 0] = values
+    stencils[:, 1] = padded[1 : size + 1]
+    stencils[:, 2] = padded[cols : size + cols]
+    stencils[:, 3] = padded[cols + 1 : size + cols + 1]
+    return stencils
+
+
 def _bilinear(
-    values: np.ndarray, flat: np.ndarray, cols: int, tx: np.ndarray, ty: np.ndarray
+    stencils: np.ndarray, flat: np.ndarray, tx: np.ndarray, ty: np.ndarray
 ) -> np.ndarray:
-    """Bilinear interpolation of a flattened (H, W) grid at cell ``flat`` + (tx, ty)."""
-    v00 = values[flat]
-    v10 = values[flat + 1]
-    v01 = values[flat + cols]
-    v11 = values[flat + cols + 1]
+    """Bilinear interpolation in cell ``flat`` + (tx, ty) of a grid's :func:`_stencils`."""
+    v00, v10, v01, v11 = stencils.take(flat, axis=0).T
     bottom = v00 + tx * (v10 - v00)
     top = v01 + tx * (v11 - v01)
     return bottom + ty * (top - bottom)
@@ -216,7 +235,7 @@ def _grid_elevation(
     ``sum_g w(d) z_g`` and ``sum_g w(d)`` over the open disc d < R are one correlation each
     with a fixed kernel, done by FFT for all centres at once (a few ms instead of ~110
     bincount passes). The few centres with no bin within R go through
-    :func:`ground_elevation` (radius growth) with the bins as weighted ground points.
+    :func:`_far_elevation` (radius growth) with the bins as weighted ground points.
     """
     from scipy import fft
 
@@ -228,11 +247,8 @@ def _grid_elevation(
     # Terrain centre (i, j) sits on the corner between fine bins per_cell * i + per_cell / 2
     # - 1 and + per_cell / 2; a fine bin t bins past that corner lies (t + 1/2) step away.
     half = int(np.ceil(config.radius / step)) + 1
-    offset = (np.arange(-half, half) + 0.5) * step
-    d2 = offset[:, None] ** 2 + offset[None, :] ** 2
-    kernel = np.where(d2 < config.radius**2, 1.0 / np.maximum(d2, MIN_DISTANCE**2), 0.0)
-    size = [fft.next_fast_len(n + 2 * half - 1, real=True) for n in mass.shape]
-    spectrum = fft.rfft2(kernel[::-1, ::-1], size)
+    size = tuple(fft.next_fast_len(n + 2 * half - 1, real=True) for n in mass.shape)
+    spectrum = _kernel_spectrum(size, half, step, config.radius)
     stacked = fft.rfft2(np.stack([z_sum, mass]), size, workers=1)
     full = fft.irfft2(stacked * spectrum, size, workers=1)
     # full[..., p + half - 1] = sum_t grid[p + t] kernel[t + half] (correlation at fine p).
@@ -247,21 +263,78 @@ def _grid_elevation(
     far = needed & ~near
     if far.any():
         node_j, node_i = np.nonzero(far)
-        i0, j0 = origin
-        centres = np.column_stack([(node_i + i0 + 0.5) * cell, (node_j + j0 + 0.5) * cell])
-        bin_j, bin_i = np.nonzero(mass)
-        count = mass[bin_j, bin_i]
-        bins = np.column_stack(
-            [
-                (bin_i + i0 * per_cell + 0.5) * step,
-                (bin_j + j0 * per_cell + 0.5) * step,
-                z_sum[bin_j, bin_i] / count,
-            ]
-        )
-        far_elevation, far_valid = ground_elevation(centres, bins, config, count)
+        far_elevation, far_valid = _far_elevation(mass, z_sum, node_j, node_i, config)
         elevation[node_j, node_i] = np.where(far_valid, far_elevation, 0.0)
         valid[node_j, node_i] = far_valid
     return elevation, valid
+
+
+@functools.lru_cache(maxsize=8)
+def _kernel_spectrum(size: tuple[int, int], half: int, step: float, radius: float) -> np.ndarray:
+    """rfft2 of the flipped disc kernel ``1 / d^2`` (d < radius) for an FFT of ``size``.
+
+    Cached: it depends on the configuration and the padded grid size only, and successive
+    submaps of one sensor mostly share the size (next_fast_len rounds it up).
+    """
+    from scipy import fft
+
+    offset = (np.arange(-half, half) + 0.5) * step
+    d2 = offset[:, None] ** 2 + offset[None, :] ** 2
+    kernel = np.where(d2 < radius**2, 1.0 / np.maximum(d2, MIN_DISTANCE**2), 0.0)
+    spectrum = fft.rfft2(kernel[::-1, ::-1], size)
+    spectrum.flags.writeable = False
+    return spectrum
+
+
+def _far_elevation(
+    mass: np.ndarray,
+    z_sum: np.ndarray,
+    node_j: np.ndarray,
+    node_i: np.ndarray,
+    config: HeightConfig,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The formula with radius growth at terrain centres that have no ground bin within R.
+
+    The same sums as :func:`ground_elevation` with each occupied bin as a ground point of
+    multiplicity ``mass`` at its centre, but read from the bin grid through fixed offsets
+    instead of KD-tree pair lists (~2 ms instead of ~15 ms for the few hundred such centres
+    of a submap). A centre takes the smallest radius R + k dR <= R_max that holds some bin
+    (d < radius, the formula's open disc). Since nothing lies within the previous radius,
+    each step only reads the ring between the two: the disc's sums are the ring's.
+    Returns (elevation (P,) float64, NaN where invalid; valid (P,) bool).
+    """
+    per_cell = GROUND_BINS_PER_CELL
+    step = config.terrain_cell / per_cell
+    reach = int(np.ceil(config.radius_max / step)) + 1
+    padded_mass = np.pad(mass, reach)
+    padded_z = np.pad(z_sum, reach)
+    padded_cols = padded_mass.shape[1]
+    # Fine-bin corner of each centre (the bin at offset t lies (t + 1/2) step away).
+    corner = (node_j * per_cell + per_cell // 2 + reach) * padded_cols + (
+        node_i * per_cell + per_cell // 2 + reach
+    )
+    t = np.arange(-reach, reach)
+    d = np.sqrt(((t[:, None] + 0.5) * step) ** 2 + ((t[None, :] + 0.5) * step) ** 2).ravel()
+    offsets = (t[:, None] * padded_cols + t[None, :]).ravel()
+    elevation = np.full(len(corner), np.nan)
+    pending = np.arange(len(corner))
+    inner = config.radius
+    steps = 1
+    while len(pending):
+        radius = config.radius + steps * config.radius_step
+        if radius > config.radius_max + 1e-9:
+            break
+        steps += 1
+        ring = np.flatnonzero((d >= inner) & (d < radius))
+        inner = radius
+        weight = 1.0 / np.maximum(d[ring], MIN_DISTANCE) ** 2
+        cells = corner[pending, None] + offsets[ring]
+        denominator = padded_mass.take(cells) @ weight
+        found = denominator > 0
+        numerator = padded_z.take(cells[found]) @ weight
+        elevation[pending[found]] = numerator / denominator[found]
+        pending = pending[~found]
+    return elevation, np.isfinite(elevation)
 
 
 def _fine_ground_grid(
