@@ -39,26 +39,47 @@ def voxel_neighbour_counts(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """
     if len(points) == 0:
         return np.zeros(0, dtype=np.int32)
-    # Contiguous columns; +1 leaves an empty border so the box sum needs no bounds checks.
-    ijk = []
-    for axis in range(3):
-        column = np.ascontiguousarray(points[:, axis], dtype=np.float64)
-        ijk.append(((column - column.min()) * (1.0 / voxel_size)).astype(np.int64) + 1)
-    dims = np.array([index.max() + 2 for index in ijk], dtype=np.int64)
-    flat = (ijk[0] * dims[1] + ijk[1]) * dims[2] + ijk[2]
+    ijk = [_voxel_index(points[:, axis], voxel_size) for axis in range(3)]
+    # +2: an empty border on both sides, so the box sum needs no bounds checks.
+    dims = np.array([int(index.max()) + 3 for index in ijk], dtype=np.int64)
+    # The flat index of (i + 1, j + 1, k + 1), computed in place in the first column.
+    flat = ijk[0]
+    flat *= dims[1]
+    flat += ijk[1]
+    flat *= dims[2]
+    flat += ijk[2] + (dims[1] + 1) * dims[2] + 1
     if np.prod(dims.astype(np.float64)) > _MAX_CELLS:
         return _sparse_block_counts(flat, dims)
     grid = np.bincount(flat, minlength=int(np.prod(dims))).astype(np.int32).reshape(dims)
-    for axis in range(3):
-        summed = grid.copy()
-        lead = [slice(None)] * 3
-        lag = [slice(None)] * 3
-        lead[axis] = slice(1, None)
-        lag[axis] = slice(None, -1)
-        summed[tuple(lead)] += grid[tuple(lag)]
-        summed[tuple(lag)] += grid[tuple(lead)]
-        grid = summed
-    return grid.ravel()[flat] - 1
+    return _block_sums(grid).ravel().take(flat) - 1
+
+
+def _voxel_index(column: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Cell index (N,) intp along one axis, ``int((c - min(c)) / voxel_size)`` in float64.
+
+    In place on one float64 copy of the column: fresh large arrays cost page faults.
+    """
+    values = column.astype(np.float64)
+    values -= values.min()
+    values *= 1.0 / voxel_size
+    return values.astype(np.intp)
+
+
+def _block_sums(grid: np.ndarray) -> np.ndarray:
+    """Sum of each interior cell's 3 x 3 x 3 block of an int (D0, D1, D2) grid.
+
+    Separable: three passes of three-cell sums, each only over the cells the next pass or
+    the result reads (the border of the output is left unset). The input is overwritten.
+    """
+    other = np.empty_like(grid)
+    inner = slice(1, -1)
+    np.add(grid[:-2], grid[inner], out=other[inner])
+    other[inner] += grid[2:]
+    np.add(other[inner, :-2], other[inner, inner], out=grid[inner, inner])
+    grid[inner, inner] += other[inner, 2:]
+    np.add(grid[inner, inner, :-2], grid[inner, inner, inner], out=other[inner, inner, inner])
+    other[inner, inner, inner] += grid[inner, inner, 2:]
+    return other
 
 
 def _sparse_block_counts(flat: np.ndarray, dims: np.ndarray) -> np.ndarray:
