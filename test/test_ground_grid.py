@@ -7,6 +7,7 @@ from forestlpr_ros.bench.clouds import GROUND, forest_scene
 from forestlpr_ros.config import CSFConfig, PreprocessConfig
 from forestlpr_ros.errors import BadPointCloud
 from forestlpr_ros.preprocessing import Preprocessor
+from forestlpr_ros.preprocessing import cloth as cloth_module
 from forestlpr_ros.preprocessing.cloth import settle
 from forestlpr_ros.preprocessing.ground import library_ground_mask, segment_ground
 from forestlpr_ros.preprocessing.height import normalise_heights
@@ -134,3 +135,57 @@ def test_library_method_stays_selectable():
     assert abs(grid.counts['band'] - library.counts['band']) < 0.03 * library.counts['band']
     with pytest.raises(Exception, match="csf.method must be 'grid' or 'library'"):
         CSFConfig(method='cloth')
+
+
+def _relax_two_dimensional(cloth, obstacle, lift, iterations):
+    """The membrane's Jacobi iterations written on 2-D views (the formulation before the
+    flattened one in cloth._relax): the reference the faster code must equal bit for bit."""
+    rows, cols = cloth.shape
+    if rows < 2 or cols < 2:
+        return cloth
+    padded = np.empty((rows + 2, cols + 2), dtype=np.float32)
+    inner = padded[1:-1, 1:-1]
+    inner[...] = cloth
+    for iteration in range(iterations):
+        padded[0, 1:-1] = 2 * padded[1, 1:-1] - padded[2, 1:-1]
+        padded[-1, 1:-1] = 2 * padded[-2, 1:-1] - padded[-3, 1:-1]
+        padded[1:-1, 0] = 2 * padded[1:-1, 1] - padded[1:-1, 2]
+        padded[1:-1, -1] = 2 * padded[1:-1, -2] - padded[1:-1, -3]
+        neighbours = padded[:-2, 1:-1] + padded[2:, 1:-1]
+        neighbours += padded[1:-1, :-2]
+        neighbours += padded[1:-1, 2:]
+        neighbours *= np.float32(0.25)
+        neighbours += np.float32(lift)
+        np.minimum(neighbours, obstacle, out=neighbours)
+        moved = float(np.abs(neighbours - inner).max())
+        inner[...] = neighbours
+        if iteration % 8 == 7 and moved < cloth_module.TOLERANCE:
+            break
+    return inner.copy()
+
+
+@pytest.mark.parametrize('shape', [(2, 2), (2, 7), (3, 3), (4, 9), (5, 4), (37, 23), (120, 97)])
+def test_membrane_iterations_equal_the_two_dimensional_formulation(shape):
+    rng = np.random.default_rng(sum(shape))
+    obstacle = rng.normal(0, 0.5, shape).astype(np.float32)
+    start = obstacle - np.float32(1.0)
+    for iterations in (1, 7, 8, 48):
+        np.testing.assert_array_equal(
+            cloth_module._relax(start, obstacle, 0.01, iterations),
+            _relax_two_dimensional(start, obstacle, 0.01, iterations),
+        )
+
+
+def test_settled_forest_cloth_equals_the_two_dimensional_formulation(monkeypatch):
+    points = forest_scene(60_000, seed=4).points
+    x, y, z = (points[:, axis] for axis in range(3))
+    step = CSFConfig().cloth_resolution
+    x0, y0 = float(x.min()) - 2 * step, float(y.min()) - 2 * step
+    shape = (
+        int((float(y.max()) - float(y.min())) / step) + 4,
+        int((float(x.max()) - float(x.min())) / step) + 4,
+    )
+    lowest, _ = cloth_module.lowest_raster(x, y, z, x0, y0, shape, step)
+    fast = settle(lowest, CSFConfig().grid_lift)
+    monkeypatch.setattr(cloth_module, '_relax', _relax_two_dimensional)
+    np.testing.assert_array_equal(fast, settle(lowest, CSFConfig().grid_lift))

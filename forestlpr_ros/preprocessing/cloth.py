@@ -112,32 +112,69 @@ def _relax(cloth: np.ndarray, obstacle: np.ndarray, lift: float, iterations: int
 
     Beyond the edges the cloth is extended linearly, so that a plane is a fixed point right
     up to the border (a mirrored edge would be a ridge the membrane could not climb).
+
+    The update runs on the flattened padded grid: rows 1 .. H of a (H + 2, W + 2) buffer
+    are one contiguous run, and its four neighbours are the same run shifted by one row or
+    one element, so every operation is on contiguous 1-D arrays (~2x faster than 2-D
+    views). The two border columns inside that run get meaningless values, overwritten by
+    the edge extension before they are read; two buffers take turns, so nothing is copied.
+    Every node gets the same float32 operations in the same order as a 2-D formulation.
     """
     rows, cols = cloth.shape
     if rows < 2 or cols < 2:
         return cloth
-    padded = np.empty((rows + 2, cols + 2), dtype=np.float32)
-    inner = padded[1:-1, 1:-1]
-    neighbours = np.empty_like(cloth)
+    width = cols + 2
+    run = rows * width
+    # Zeros: the corners are never written and stay finite in the meaningless columns.
+    current = np.zeros((rows + 2, width), dtype=np.float32)
+    following = np.zeros_like(current)
+    current[1:-1, 1:-1] = cloth
+    bound = np.full((rows, width), np.inf, dtype=np.float32)
+    bound[:, 1:-1] = obstacle
+    bound = bound.ravel()
     lift32 = np.float32(lift)
     quarter = np.float32(0.25)
-    inner[...] = cloth
+    edges = _edge_extensions(rows, cols)
+    doubled = [np.empty(current[edge].shape, dtype=np.float32) for _, edge, _ in edges]
     for iteration in range(iterations):
-        np.subtract(2 * padded[1, 1:-1], padded[2, 1:-1], out=padded[0, 1:-1])
-        np.subtract(2 * padded[-2, 1:-1], padded[-3, 1:-1], out=padded[-1, 1:-1])
-        np.subtract(2 * padded[1:-1, 1], padded[1:-1, 2], out=padded[1:-1, 0])
-        np.subtract(2 * padded[1:-1, -2], padded[1:-1, -3], out=padded[1:-1, -1])
-        np.add(padded[:-2, 1:-1], padded[2:, 1:-1], out=neighbours)
-        neighbours += padded[1:-1, :-2]
-        neighbours += padded[1:-1, 2:]
+        for (border, edge, inside), twice in zip(edges, doubled):
+            np.add(current[edge], current[edge], out=twice)  # 2 x, exactly
+            np.subtract(twice, current[inside], out=current[border])
+        flat = current.ravel()
+        neighbours = following.ravel()[width : width + run]
+        np.add(flat[:run], flat[2 * width : 2 * width + run], out=neighbours)
+        neighbours += flat[width - 1 : width - 1 + run]
+        neighbours += flat[width + 1 : width + 1 + run]
         neighbours *= quarter
         neighbours += lift32
-        np.minimum(neighbours, obstacle, out=neighbours)
+        np.minimum(neighbours, bound, out=neighbours)
+        current, following = following, current
         if iteration % 8 == 7:
-            moved = float(np.abs(neighbours - inner).max())
-            inner[...] = neighbours
+            moved = float(np.abs(current[1:-1, 1:-1] - following[1:-1, 1:-1]).max())
             if moved < TOLERANCE:
                 break
-        else:
-            inner[...] = neighbours
-    return inner.copy()
+    return current[1:-1, 1:-1].copy()
+
+
+def _edge_extensions(rows: int, cols: int) -> list[tuple[tuple, tuple, tuple]]:
+    """(border, edge, inside) indices of a (rows + 2, cols + 2) buffer: border = 2 edge - inside.
+
+    The first and last rows together as one strided view (rows 0 and rows + 1 from 1 and
+    rows, and 2 and rows - 1) where there are at least four rows; the columns one at a time
+    (a view two columns wide would make every operation's inner loop two elements long).
+    """
+    inner_rows = slice(1, rows + 1)
+    inner_cols = slice(1, cols + 1)
+    if rows >= 4:
+        row_triples = [
+            (slice(0, rows + 2, rows + 1), slice(1, rows + 1, rows - 1), slice(2, rows, rows - 3))
+        ]
+    else:
+        row_triples = [(0, 1, 2), (rows + 1, rows, rows - 1)]
+    extensions = [
+        ((border, inner_cols), (edge, inner_cols), (inside, inner_cols))
+        for border, edge, inside in row_triples
+    ]
+    for border, edge, inside in ((0, 1, 2), (cols + 1, cols, cols - 1)):
+        extensions.append(((inner_rows, border), (inner_rows, edge), (inner_rows, inside)))
+    return extensions
