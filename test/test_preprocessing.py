@@ -219,6 +219,46 @@ def test_voxel_counts_match_brute_force():
     np.testing.assert_array_equal(counts, brute)
 
 
+def test_voxel_counts_on_a_forest_equal_a_count_over_sorted_cells():
+    """The dense grid and its box sums against 27 look-ups in the sorted occupied cells."""
+    points = forest_scene(80_000, seed=5).points  # float32, as the pipeline passes them
+    counts = voxel_neighbour_counts(points, 0.5)
+    xyz = points.astype(np.float64)
+    cells = ((xyz - xyz.min(axis=0)) * 2.0).astype(np.int64)
+    keys = (cells[:, 0] * 4096 + cells[:, 1]) * 4096 + cells[:, 2]
+    occupied, inverse, per_cell = np.unique(keys, return_inverse=True, return_counts=True)
+    block = np.zeros(len(occupied), dtype=np.int64)
+    for offset in np.ndindex(3, 3, 3):
+        di, dj, dk = np.array(offset) - 1
+        wanted = occupied + (di * 4096 + dj) * 4096 + dk
+        where = np.minimum(np.searchsorted(occupied, wanted), len(occupied) - 1)
+        hit = occupied[where] == wanted
+        block[hit] += per_cell[where[hit]]
+    np.testing.assert_array_equal(counts, block[inverse] - 1)
+
+
+def test_row_selection_and_validation_fast_paths_keep_the_same_rows():
+    from forestlpr_ros.preprocessing.pipeline import _rows, validate_points
+
+    rng = np.random.default_rng(4)
+    points = rng.normal(0, 10, (5000, 4)).astype(np.float32)
+    mask = rng.random(5000) < 0.6
+    for array in (points, points[:, :3], np.ascontiguousarray(points[:, :3]), points[:0]):
+        selected = _rows(array, mask[: len(array)])
+        np.testing.assert_array_equal(selected, array[mask[: len(array)]])
+        assert selected.dtype == array.dtype and selected.flags.c_contiguous
+    config = PreprocessConfig()
+    np.testing.assert_array_equal(validate_points(points, config), points[:, :3])
+    overflowing = points.copy()
+    overflowing[7, :3] = 3e38  # finite values whose row sum overflows: dropped as before
+    np.testing.assert_array_equal(
+        validate_points(overflowing, config), np.delete(points[:, :3], 7, axis=0)
+    )
+    overflowing[8, 0] = 2001.0  # beyond max_extent
+    with pytest.raises(BadPointCloud, match='absurd extent'):
+        validate_points(overflowing, config)
+
+
 @pytest.mark.parametrize('num_points', [30_000, 80_000])
 def test_voxel_denoising_agrees_with_exact_statistical_outlier_removal(num_points):
     scene = forest_scene(num_points, seed=3)

@@ -68,12 +68,18 @@ def validate_points(points: object, config: PreprocessConfig) -> np.ndarray:
     if len(array) == 0:
         raise BadPointCloud('point cloud is empty (0 points)')
     xyz = np.asarray(array[:, :3], dtype=np.float32)
-    # NaN and inf propagate through the sum (a float32 overflow there is absurd anyway).
-    with np.errstate(over='ignore', invalid='ignore'):
-        finite = np.isfinite(xyz[:, 0] + xyz[:, 1] + xyz[:, 2])
-    if not finite.all():
-        xyz = xyz[finite]
-        logger.debug('dropped %d NaN/inf points', int((~finite).sum()))
+    # Largest and smallest value first: NaN propagates through both, so finite bounds within
+    # max_extent (<= 1e6: no overflow in a row sum) mean every row is finite, and the
+    # row-wise check (a pass over the points) is only needed when they are not.
+    high, low = float(xyz.max()), float(xyz.min())
+    bounded = bool(np.isfinite(high) and np.isfinite(low)) and max(high, -low) <= config.max_extent
+    if not bounded:
+        # NaN and inf propagate through the sum (a float32 overflow there is absurd anyway).
+        with np.errstate(over='ignore', invalid='ignore'):
+            finite = np.isfinite(xyz[:, 0] + xyz[:, 1] + xyz[:, 2])
+        if not finite.all():
+            xyz = xyz[finite]
+            logger.debug('dropped %d NaN/inf points', int((~finite).sum()))
     if len(xyz) < config.min_points:
         dropped = len(array) - len(xyz)
         detail = f' ({dropped} NaN/inf dropped)' if dropped else ''
@@ -81,12 +87,13 @@ def validate_points(points: object, config: PreprocessConfig) -> np.ndarray:
             f'too few points: {len(xyz)} finite of {len(array)}{detail}, '
             f'need min_points={config.min_points!r}'
         )
-    extent = max(float(xyz.max()), -float(xyz.min()))
-    if extent > config.max_extent:
-        raise BadPointCloud(
-            f'absurd extent: a coordinate of {extent:.6g} m exceeds '
-            f'max_extent={config.max_extent!r} m (wrong units or frame?)'
-        )
+    if not bounded:
+        extent = max(float(xyz.max()), -float(xyz.min()))
+        if extent > config.max_extent:
+            raise BadPointCloud(
+                f'absurd extent: a coordinate of {extent:.6g} m exceeds '
+                f'max_extent={config.max_extent!r} m (wrong units or frame?)'
+            )
     return xyz
 
 
@@ -176,7 +183,16 @@ class Preprocessor:
 
 
 def _rows(points: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """``points[mask]`` for an (N, 3) array, ~5x faster than boolean indexing."""
+    """``points[mask]`` for an (N, C) array.
+
+    A C-contiguous array is viewed as N opaque rows of C values, so the selection copies
+    one block per row (~2x faster than ``np.compress`` along axis 0, ~4x faster than 2-D
+    boolean indexing); any other layout goes through ``np.compress``.
+    """
+    if points.ndim == 2 and points.flags.c_contiguous and points.shape[1] > 0:
+        row = np.dtype((np.void, points.shape[1] * points.itemsize))
+        selected = points.view(row).reshape(-1)[mask]
+        return selected.view(points.dtype).reshape(-1, points.shape[1])
     return np.compress(mask, points, axis=0)
 
 
