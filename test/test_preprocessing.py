@@ -237,6 +237,17 @@ def test_voxel_counts_on_a_forest_equal_a_count_over_sorted_cells():
     np.testing.assert_array_equal(counts, block[inverse] - 1)
 
 
+def test_voxel_counts_sorted_fallback_equals_the_dense_grid(monkeypatch):
+    from forestlpr_ros.preprocessing import denoise
+
+    points = forest_scene(30_000, seed=6).points
+    dense = voxel_neighbour_counts(points, 0.5)
+    dense_mask = outlier_mask(points, DenoiseConfig())
+    monkeypatch.setattr(denoise, '_MAX_CELLS', 0)
+    np.testing.assert_array_equal(voxel_neighbour_counts(points, 0.5), dense)
+    np.testing.assert_array_equal(outlier_mask(points, DenoiseConfig()), dense_mask)
+
+
 def test_row_selection_and_validation_fast_paths_keep_the_same_rows():
     from forestlpr_ros.preprocessing.pipeline import _rows, validate_points
 

@@ -37,32 +37,49 @@ def voxel_neighbour_counts(points: np.ndarray, voxel_size: float) -> np.ndarray:
     ``_MAX_CELLS`` cells (the usual case: a 60 m submap at 0.5 m is ~1M cells), otherwise a
     sorted list of occupied cells (slower, same result).
     """
+    blocks = _block_counts(points, voxel_size)
+    return blocks.astype(np.int32) - np.int32(1)
+
+
+def _block_counts(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Points (N,) in the 3x3x3 cell block around each point, itself included.
+
+    uint16 where no block can exceed it, else int32: the counting passes move half the
+    bytes, and :func:`voxel_outlier_mask` uses these directly.
+    """
     if len(points) == 0:
         return np.zeros(0, dtype=np.int32)
     ijk = [_voxel_index(points[:, axis], voxel_size) for axis in range(3)]
     # +2: an empty border on both sides, so the box sum needs no bounds checks.
-    dims = np.array([int(index.max()) + 3 for index in ijk], dtype=np.int64)
+    dims = [int(index.max()) + 3 for index in ijk]
+    cells = dims[0] * dims[1] * dims[2]
     # The flat index of (i + 1, j + 1, k + 1), computed in place in the first column.
-    flat = ijk[0]
+    flat = ijk[0].astype(np.int32 if cells < 2**31 else np.int64, copy=False)
     flat *= dims[1]
     flat += ijk[1]
     flat *= dims[2]
-    flat += ijk[2] + (dims[1] + 1) * dims[2] + 1
-    if np.prod(dims.astype(np.float64)) > _MAX_CELLS:
-        return _sparse_block_counts(flat, dims)
-    grid = np.bincount(flat, minlength=int(np.prod(dims))).astype(np.int32).reshape(dims)
-    return _block_sums(grid).ravel().take(flat) - 1
+    flat += ijk[2]
+    flat += (dims[1] + 1) * dims[2] + 1
+    if cells > _MAX_CELLS:
+        return _sparse_block_counts(flat.astype(np.int64), np.array(dims, dtype=np.int64))
+    occupancy = np.bincount(flat, minlength=cells)
+    # A block holds at most 27 times the fullest cell (a 0.5 m cell of a 300k-point
+    # submap holds ~1-2k points).
+    small = 27 * int(occupancy.max()) <= np.iinfo(np.uint16).max
+    grid = occupancy.astype(np.uint16 if small else np.int32).reshape(dims)
+    return _block_sums(grid).ravel().take(flat)
 
 
 def _voxel_index(column: np.ndarray, voxel_size: float) -> np.ndarray:
-    """Cell index (N,) intp along one axis, ``int((c - min(c)) / voxel_size)`` in float64.
+    """Cell index (N,) along one axis, ``int((c - min(c)) / voxel_size)`` in float64.
 
-    In place on one float64 copy of the column: fresh large arrays cost page faults.
+    In place on one float64 copy of the column (fresh large arrays cost page faults);
+    int32 unless the index could exceed it.
     """
     values = column.astype(np.float64)
     values -= values.min()
     values *= 1.0 / voxel_size
-    return values.astype(np.intp)
+    return values.astype(np.int32 if values.max() < 2**30 else np.int64)
 
 
 def _block_sums(grid: np.ndarray) -> np.ndarray:
@@ -92,7 +109,7 @@ def _sparse_block_counts(flat: np.ndarray, dims: np.ndarray) -> np.ndarray:
                 where = np.minimum(np.searchsorted(cells, shifted), len(cells) - 1)
                 found = cells[where] == shifted
                 block[found] += counts[where[found]]
-    return (block[inverse] - 1).astype(np.int32)
+    return block[inverse].astype(np.int32)
 
 
 def statistical_outlier_mask(points: np.ndarray, neighbors: int, std_ratio: float) -> np.ndarray:
@@ -115,18 +132,19 @@ def voxel_outlier_mask(
     """Keep mask (N,) bool of SOR on the voxel-grid k-NN distance estimate (module doc)."""
     if len(points) == 0:
         return np.zeros(0, dtype=bool)
-    counts = voxel_neighbour_counts(points, voxel_size)
+    # n(p) + 1: the block's points including p.
+    blocks = _block_counts(points, voxel_size)
     # d(n) takes one value per distinct count: mean and std over the histogram of counts
     # (a few hundred values) instead of over every point; d falls with n, so the kept
     # points are those with a count of at least the smallest n whose d(n) is in range.
-    histogram = np.bincount(counts)
-    present = np.flatnonzero(histogram)
+    histogram = np.bincount(blocks)
+    present = np.flatnonzero(histogram)  # n + 1
     frequency = histogram[present].astype(np.float64)
-    distance = 3.0 * voxel_size * np.cbrt((neighbors + 1.0) / (present + 1.0))
-    mean = np.dot(frequency, distance) / len(counts)
-    std = np.sqrt(max(np.dot(frequency, (distance - mean) ** 2) / len(counts), 0.0))
+    distance = 3.0 * voxel_size * np.cbrt((neighbors + 1.0) / present)
+    mean = np.dot(frequency, distance) / len(blocks)
+    std = np.sqrt(max(np.dot(frequency, (distance - mean) ** 2) / len(blocks), 0.0))
     kept = present[distance <= mean + std_ratio * std]
-    return counts >= (kept.min() if len(kept) else histogram.size)
+    return blocks >= (kept.min() if len(kept) else histogram.size)
 
 
 def outlier_mask(points: np.ndarray, config: DenoiseConfig) -> np.ndarray:
