@@ -61,14 +61,26 @@ def lowest_raster(
     """
     rows, cols = shape
     inverse = 1.0 / resolution
-    col = ((x - x0) * inverse + 0.5).astype(np.intp)
-    row = ((y - y0) * inverse + 0.5).astype(np.intp)
-    np.clip(col, 0, cols - 1, out=col)
-    np.clip(row, 0, rows - 1, out=row)
-    node = row * cols + col
+    col = _node_index(x, x0, inverse, cols)
+    node = _node_index(y, y0, inverse, rows)
+    node *= cols
+    node += col
     lowest = np.full(rows * cols, np.inf, dtype=np.float32)
     np.minimum.at(lowest, node, z.astype(np.float32, copy=False))
     return lowest.reshape(rows, cols), node
+
+
+def _node_index(values: np.ndarray, origin: float, inverse: float, count: int) -> np.ndarray:
+    """``int((v - origin) * inverse + 0.5)`` clipped to [0, count), in the dtype of ``values``.
+
+    The same arithmetic as the expression, done in place on one temporary.
+    """
+    scaled = np.subtract(values, origin)
+    scaled *= inverse
+    scaled += 0.5
+    index = scaled.astype(np.intp)
+    np.clip(index, 0, count - 1, out=index)
+    return index
 
 
 def settle(lowest: np.ndarray, lift: float) -> np.ndarray:

@@ -351,9 +351,9 @@ def _segment_with_grid_cloth(xyz: np.ndarray, config: CSFConfig) -> GroundSegmen
         )
     timings: dict[str, float] = {}
     start = time.perf_counter()
-    x = xyz[:, 0]
-    y = xyz[:, 1]
-    z = xyz[:, 2]
+    # Contiguous copies: reductions and arithmetic on a strided column of (N, 3) run
+    # several times slower, and each column is read a few times here.
+    x, y, z = (np.ascontiguousarray(xyz[:, axis]) for axis in range(3))
     x_min, x_max = float(x.min()), float(x.max())
     y_min, y_max = float(y.min()), float(y.max())
     step = config.cloth_resolution
@@ -372,7 +372,7 @@ def _segment_with_grid_cloth(xyz: np.ndarray, config: CSFConfig) -> GroundSegmen
     heights = settle(lowest, config.grid_lift)
     timings['csf'] = (time.perf_counter() - start) * 1000
     start = time.perf_counter()
-    offset = z - heights.ravel()[node]
+    offset = z - heights.ravel().take(node)
     mask = np.abs(offset) < np.float32(config.class_threshold)
     timings['classify'] = (time.perf_counter() - start) * 1000
     cloth = Cloth(x0=x0, y0=y0, resolution=step, heights=heights.astype(np.float64))
