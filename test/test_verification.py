@@ -185,6 +185,34 @@ def test_voxel_downsample_and_band_cells_average_their_points():
     np.testing.assert_array_equal(counts[order], [2, 1])
 
 
+def _voxel_means_by_sorting(points, voxel):
+    """voxel_downsample's formulation with np.unique (the reference for the dense grid)."""
+    points = np.asarray(points, dtype=np.float64)
+    keys = np.floor(points[:, :3] / voxel).astype(np.int64)
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    sums = np.zeros((len(counts), points.shape[1]))
+    for column in range(points.shape[1]):
+        sums[:, column] = np.bincount(inverse, weights=points[:, column], minlength=len(counts))
+    return (sums / counts[:, None]).astype(np.float32)
+
+
+@pytest.mark.parametrize('extent', [60.0, 5000.0], ids=['submap-dense-grid', 'wide-sorted'])
+def test_voxel_downsample_equals_the_sorted_formulation(extent):
+    from forestlpr_ros.bench.clouds import forest_scene
+
+    scene = forest_scene(60_000, seed=9).points.astype(np.float64)
+    scene[:, :2] *= extent / 60.0
+    heights = np.random.default_rng(9).uniform(1, 6, len(scene))
+    band = np.column_stack([scene, heights])
+    for voxel in (0.3, 1.0):
+        np.testing.assert_array_equal(
+            voxel_downsample(band, voxel), _voxel_means_by_sorting(band, voxel)
+        )
+
+
 def test_geometry_round_trips_through_its_array(world, verifier):
     geometry = verifier.prepare(*world.submap((0.0, 0.0), 0.0, seed=1)[:3])
     assert geometry.points.dtype == np.float32 and geometry.points.shape[1] == 4

@@ -125,13 +125,34 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     points = np.asarray(points, dtype=np.float64)
     if len(points) == 0 or voxel <= 0:
         return points.astype(np.float32)
-    keys = np.floor(points[:, :3] / voxel).astype(np.int64)
-    keys -= keys.min(axis=0)
-    span = keys.max(axis=0) + 1
-    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
-    if int(np.prod(span)) < 2**31:
-        flat = flat.astype(np.int32)  # a submap's box: sorting half the bytes is faster
-    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    # Column by column: contiguous arithmetic, no axis-0 reductions of an (N, 3) array.
+    keys = []
+    for axis in range(3):
+        key = np.floor(points[:, axis] / voxel).astype(np.int64)
+        key -= key.min()
+        keys.append(key)
+    span = [int(key.max()) + 1 for key in keys]
+    cells = span[0] * span[1] * span[2]
+    flat = keys[0]
+    flat *= span[1]
+    flat += keys[1]
+    flat *= span[2]
+    flat += keys[2]
+    if cells < 2**31:
+        flat = flat.astype(np.int32)  # a submap's box: half the bytes to sort or count
+    # A submap's box is small (60 m x 60 m x ~30 m at 0.3 m: ~1-3M cells): counting the
+    # points per cell on a dense grid gives the occupied cells in ascending key order, as
+    # np.unique does, without sorting the points. A box of more cells (a wide cloud or a
+    # fine voxel) is sorted instead; the dense grid costs 12 bytes a cell.
+    if cells <= 4_000_000:
+        occupancy = np.bincount(flat, minlength=cells)
+        occupied = np.flatnonzero(occupancy != 0)
+        counts = occupancy[occupied]
+        rank = np.empty(cells, dtype=np.int32)
+        rank[occupied] = np.arange(len(occupied), dtype=np.int32)
+        inverse = rank.take(flat).astype(np.intp)
+    else:
+        _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
     sums = np.zeros((len(counts), points.shape[1]))
     for column in range(points.shape[1]):
         sums[:, column] = np.bincount(inverse, weights=points[:, column], minlength=len(counts))
