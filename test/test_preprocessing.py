@@ -368,7 +368,11 @@ def test_too_wide_cloud_is_refused_before_csf():
         simulate_cloth(points, config)
 
 
-def test_terrain_grid_fft_sums_equal_the_formula_on_ground_bins():
+@pytest.mark.parametrize(
+    'low, high', [(-4.0, 4.0), (-9.9, -3.0), (2.0, 9.9)], ids=['middle', 'low-edge', 'high-edge']
+)
+def test_terrain_grid_fft_sums_equal_the_formula_on_ground_bins(low, high):
+    """The folded circular FFT sums, also with ground up to the grid's edges (no margin)."""
     from forestlpr_ros.preprocessing.height import (
         GROUND_BINS_PER_CELL,
         _fine_ground_grid,
@@ -376,7 +380,7 @@ def test_terrain_grid_fft_sums_equal_the_formula_on_ground_bins():
     )
 
     rng = np.random.default_rng(7)
-    ground = np.column_stack([rng.uniform(-4, 4, (600, 2)), rng.normal(0, 0.3, 600)])
+    ground = np.column_stack([rng.uniform(low, high, (600, 2)), rng.normal(0, 0.3, 600)])
     config = HeightConfig()
     origin, shape = (-20, -20), (40, 40)  # centres at (i + 0.5) 0.5 m, i = -20 .. 19
     needed = np.ones(shape, dtype=bool)
@@ -395,8 +399,14 @@ def test_terrain_grid_fft_sums_equal_the_formula_on_ground_bins():
     expected = (w @ z_sum[bin_j, bin_i]) / np.where(near, w @ mass[bin_j, bin_i], 1)
     got = grid.ravel()
     np.testing.assert_allclose(got[near], expected[near], atol=1e-9)
-    # Centres beyond R grow the radius (up to 10 m): valid, and within the ground's range.
-    assert valid.all() and (np.abs(got[~near]) < 1.0).all() and (~near).sum() > 100
+    # Centres beyond R grow the radius (up to 10 m): the formula with radius growth on the
+    # bins (KD-tree); with ground at an edge, the far corners have none within 10 m.
+    bins = np.column_stack([bx, by, z_sum[bin_j, bin_i] / mass[bin_j, bin_i]])
+    centres = np.column_stack([cx.ravel(), cy.ravel()])[~near]
+    far, far_valid = ground_elevation(centres, bins, config, mass[bin_j, bin_i])
+    np.testing.assert_array_equal(valid.ravel()[~near] > 0, far_valid)
+    np.testing.assert_allclose(got[~near][far_valid], far[far_valid], atol=1e-9)
+    assert far_valid.sum() > 100 and far_valid.all() == ((low, high) == (-4.0, 4.0))
 
 
 def test_terrain_grid_far_centres_equal_the_kd_tree_formula_on_ground_bins():

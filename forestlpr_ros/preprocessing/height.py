@@ -237,8 +237,6 @@ def _grid_elevation(
     bincount passes). The few centres with no bin within R go through
     :func:`_far_elevation` (radius growth) with the bins as weighted ground points.
     """
-    from scipy import fft
-
     cell = config.terrain_cell
     per_cell = GROUND_BINS_PER_CELL
     step = cell / per_cell
@@ -247,13 +245,7 @@ def _grid_elevation(
     # Terrain centre (i, j) sits on the corner between fine bins per_cell * i + per_cell / 2
     # - 1 and + per_cell / 2; a fine bin t bins past that corner lies (t + 1/2) step away.
     half = int(np.ceil(config.radius / step)) + 1
-    size = tuple(fft.next_fast_len(n + 2 * half - 1, real=True) for n in mass.shape)
-    spectrum = _kernel_spectrum(size, half, step, config.radius)
-    stacked = fft.rfft2(np.stack([z_sum, mass]), size, workers=1)
-    full = fft.irfft2(stacked * spectrum, size, workers=1)
-    # full[..., p + half - 1] = sum_t grid[p + t] kernel[t + half] (correlation at fine p).
-    first = per_cell // 2 + half - 1
-    numerator, denominator = full[:, first::per_cell, first::per_cell][:, :rows, :cols]
+    numerator, denominator = _disc_sums(z_sum, mass, half, step, config.radius)[:, :rows, :cols]
     # FFT round-off is ~1e-12 of the largest sum; the smallest real weight is 1 / R^2.
     near = needed & (denominator > 1e-3 / config.radius**2)
     elevation = np.zeros(shape)
@@ -269,19 +261,70 @@ def _grid_elevation(
     return elevation, valid
 
 
-@functools.lru_cache(maxsize=8)
-def _kernel_spectrum(size: tuple[int, int], half: int, step: float, radius: float) -> np.ndarray:
-    """rfft2 of the flipped disc kernel ``1 / d^2`` (d < radius) for an FFT of ``size``.
+def _disc_sums(
+    z_sum: np.ndarray, mass: np.ndarray, half: int, step: float, radius: float
+) -> np.ndarray:
+    """The disc correlations at the terrain centres: (2, >= H, >= W) float64.
 
-    Cached: it depends on the configuration and the padded grid size only, and successive
-    submaps of one sensor mostly share the size (next_fast_len rounds it up).
+    [0] = sum over fine bins b with d < radius of z_sum[b] / d^2, [1] the same of mass[b],
+    at terrain centre (i, j), which sits on the fine-bin corner (per_cell i + per_cell / 2,
+    per_cell j + per_cell / 2); a bin t bins past that corner lies (t + 1/2) step away.
+    Only every per_cell-th correlation value is wanted (per_cell = 2), so the product of
+    spectra is folded to the spectrum of those samples before the inverse transform (a
+    quarter of its work), and the transform is circular: its size only has to keep the
+    wrapped-around reads of each wanted centre off the occupied bins, not to hold the
+    whole linear correlation.
+    """
+    from scipy import fft
+
+    per_cell = GROUND_BINS_PER_CELL
+    shift = per_cell // 2
+    size = []
+    for axis, count in enumerate(mass.shape):
+        occupied = np.flatnonzero(mass.any(axis=1 - axis))
+        centres = count // per_cell
+        # Centre a reads bins per_cell a + shift + [-half, half); reads beyond the end
+        # wrap to the start and must land below the first occupied bin, and vice versa.
+        needed = max(
+            count,
+            int(occupied[-1]) - shift + half + 1,
+            per_cell * (centres - 1) + shift + half - int(occupied[0]),
+        )
+        size.append(per_cell * fft.next_fast_len(-(-needed // per_cell), real=True))
+    size = tuple(size)
+    product = fft.rfft2(np.stack([z_sum, mass]), size, workers=1)
+    product *= _kernel_spectrum(size, half, step, radius, shift)
+    # Keep the samples 0, 2, 4, ... of each axis: fold the spectrum in two (the columns
+    # beyond the stored half come from the Hermitian symmetry of a real signal).
+    rows_half, cols_half = size[0] // 2, size[1] // 2
+    folded = product[:, :rows_half] + product[:, rows_half:]
+    mirrored = (-np.arange(rows_half)) % rows_half
+    kept = np.arange(cols_half // 2 + 1)
+    folded = folded[:, :, kept] + np.conj(folded[:, mirrored][:, :, cols_half - kept])
+    folded *= 0.25
+    return fft.irfft2(folded, (rows_half, cols_half), workers=1)
+
+
+@functools.lru_cache(maxsize=8)
+def _kernel_spectrum(
+    size: tuple[int, int], half: int, step: float, radius: float, shift: int
+) -> np.ndarray:
+    """rfft2 of the disc kernel ``1 / d^2`` (d < radius), laid out for :func:`_disc_sums`.
+
+    Circular convolution with it gives at sample p the correlation at fine position
+    p + shift: offset t of the kernel (the bin t past the corner) sits at index
+    (-t - shift) mod size. Cached: it depends on the configuration and the transform size
+    only, and successive submaps of one sensor mostly share the size.
     """
     from scipy import fft
 
     offset = (np.arange(-half, half) + 0.5) * step
     d2 = offset[:, None] ** 2 + offset[None, :] ** 2
     kernel = np.where(d2 < radius**2, 1.0 / np.maximum(d2, MIN_DISTANCE**2), 0.0)
-    spectrum = fft.rfft2(kernel[::-1, ::-1], size)
+    placed = np.zeros(size)
+    where = [(-np.arange(-half, half) - shift) % n for n in size]
+    placed[np.ix_(*where)] = kernel
+    spectrum = fft.rfft2(placed)
     spectrum.flags.writeable = False
     return spectrum
 
