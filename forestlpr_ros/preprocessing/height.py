@@ -141,13 +141,16 @@ def heights_terrain(
     cell = config.terrain_cell
     # Centre (i, j) of the terrain grid sits at ((i + 0.5) cell, (j + 0.5) cell); the grid
     # spans the points' stencils and everything the ground within R can reach.
+    # In place where possible: each fresh array of the points' size costs page faults.
     scale = np.float32(1.0 / cell)
-    u = points[:, 0].astype(np.float32) * scale - np.float32(0.5)
-    v = points[:, 1].astype(np.float32) * scale - np.float32(0.5)
-    i = np.floor(u)
-    j = np.floor(v)
-    tx = u - i
-    ty = v - j
+    tx = np.multiply(points[:, 0], scale, dtype=np.float32)
+    ty = np.multiply(points[:, 1], scale, dtype=np.float32)
+    tx -= np.float32(0.5)
+    ty -= np.float32(0.5)
+    i = np.floor(tx)
+    j = np.floor(ty)
+    tx -= i
+    ty -= j
     reach = int(np.ceil(config.radius / cell)) + 1
     gi = np.floor(ground[:, 0] / cell - 0.5).astype(np.int64)
     gj = np.floor(ground[:, 1] / cell - 0.5).astype(np.int64)
@@ -159,7 +162,11 @@ def heights_terrain(
     )
     cols = shape[1]
     if shape[0] * cols < 2**24:  # whole numbers below 2^24: float32 arithmetic is exact
-        flat = ((j - np.float32(j0)) * np.float32(cols) + (i - np.float32(i0))).astype(np.intp)
+        j -= np.float32(j0)  # relative first: every intermediate stays below rows * cols
+        j *= np.float32(cols)
+        i -= np.float32(i0)
+        j += i
+        flat = j.astype(np.intp)
     else:
         flat = (j - j0).astype(np.intp) * cols + (i - i0).astype(np.intp)
     # Centres some point's stencil (its cell's lower-left centre and the three beyond) uses.
@@ -169,7 +176,8 @@ def heights_terrain(
     needed[1:, :] |= needed[:-1, :]
     grid, grid_valid = _grid_elevation(ground, (i0, j0), shape, needed, config)
     grid = grid.astype(np.float32).ravel()
-    h = points[:, 2].astype(np.float32) - _bilinear(_stencils(grid, cols), flat, tx, ty)
+    h = _bilinear(_stencils(grid, cols), flat, tx, ty)
+    np.subtract(points[:, 2], h, out=h, dtype=np.float32)
     valid = np.ones(len(points), dtype=bool)
     # Where a stencil has centres without ground, renormalise over the centres that have it.
     if not grid_valid[needed].all():
@@ -214,10 +222,18 @@ def _bilinear(
     stencils: np.ndarray, flat: np.ndarray, tx: np.ndarray, ty: np.ndarray
 ) -> np.ndarray:
     """Bilinear interpolation in cell ``flat`` + (tx, ty) of a grid's :func:`_stencils`."""
-    v00, v10, v01, v11 = stencils.take(flat, axis=0).T
-    bottom = v00 + tx * (v10 - v00)
-    top = v01 + tx * (v11 - v01)
-    return bottom + ty * (top - bottom)
+    corners = stencils.take(flat, axis=0)
+    # v00 + tx (v10 - v00), v01 + tx (v11 - v01), then between them along ty; in place.
+    bottom = np.subtract(corners[:, 1], corners[:, 0])
+    bottom *= tx
+    bottom += corners[:, 0]
+    top = np.subtract(corners[:, 3], corners[:, 2])
+    top *= tx
+    top += corners[:, 2]
+    top -= bottom
+    top *= ty
+    top += bottom
+    return top
 
 
 def _grid_elevation(
