@@ -148,24 +148,42 @@ def _relax(cloth: np.ndarray, obstacle: np.ndarray, lift: float, iterations: int
     quarter = np.float32(0.25)
     edges = _edge_extensions(rows, cols)
     doubled = [np.empty(current[edge].shape, dtype=np.float32) for _, edge, _ in edges]
+    # Every view an iteration touches, made once per direction (buffer a -> b, b -> a):
+    # at the coarse levels the per-call overhead, not the arithmetic, is the cost.
+    passes = []
+    for source, target in ((current, following), (following, current)):
+        flat = source.ravel()
+        passes.append(
+            (
+                [
+                    (source[border], source[edge], source[inside], twice)
+                    for (border, edge, inside), twice in zip(edges, doubled)
+                ],
+                target.ravel()[width : width + run],
+                flat[:run],
+                flat[2 * width : 2 * width + run],
+                flat[width - 1 : width - 1 + run],
+                flat[width + 1 : width + 1 + run],
+                target[1:-1, 1:-1],
+                source[1:-1, 1:-1],
+            )
+        )
+    result = current
     for iteration in range(iterations):
-        for (border, edge, inside), twice in zip(edges, doubled):
-            np.add(current[edge], current[edge], out=twice)  # 2 x, exactly
-            np.subtract(twice, current[inside], out=current[border])
-        flat = current.ravel()
-        neighbours = following.ravel()[width : width + run]
-        np.add(flat[:run], flat[2 * width : 2 * width + run], out=neighbours)
-        neighbours += flat[width - 1 : width - 1 + run]
-        neighbours += flat[width + 1 : width + 1 + run]
+        extensions, neighbours, up, down, left, right, new, old = passes[iteration % 2]
+        for border, edge, inside, twice in extensions:
+            np.add(edge, edge, out=twice)  # 2 x, exactly
+            np.subtract(twice, inside, out=border)
+        np.add(up, down, out=neighbours)
+        neighbours += left
+        neighbours += right
         neighbours *= quarter
         neighbours += lift32
         np.minimum(neighbours, bound, out=neighbours)
-        current, following = following, current
-        if iteration % 8 == 7:
-            moved = float(np.abs(current[1:-1, 1:-1] - following[1:-1, 1:-1]).max())
-            if moved < TOLERANCE:
-                break
-    return current[1:-1, 1:-1].copy()
+        result = new
+        if iteration % 8 == 7 and float(np.abs(new - old).max()) < TOLERANCE:
+            break
+    return result.copy()
 
 
 def _edge_extensions(rows: int, cols: int) -> list[tuple[tuple, tuple, tuple]]:
