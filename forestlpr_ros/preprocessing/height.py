@@ -365,8 +365,9 @@ def _far_elevation(
     per_cell = GROUND_BINS_PER_CELL
     step = config.terrain_cell / per_cell
     reach = int(np.ceil(config.radius_max / step)) + 1
-    padded_mass = np.pad(mass, reach)
-    padded_z = np.pad(z_sum, reach)
+    padded_mass, padded_z = np.zeros((2, mass.shape[0] + 2 * reach, mass.shape[1] + 2 * reach))
+    padded_mass[reach:-reach, reach:-reach] = mass
+    padded_z[reach:-reach, reach:-reach] = z_sum
     padded_cols = padded_mass.shape[1]
     # Fine-bin corner of each centre (the bin at offset t lies (t + 1/2) step away).
     corner = (node_j * per_cell + per_cell // 2 + reach) * padded_cols + (
