@@ -28,8 +28,9 @@ same idea, written for a grid:
    the crop circle, shadows behind trunks), as CSF's copying of heights does.
 
 A point is ground when ``|z - C| < class_threshold`` (CSF's rule) with C at the point's node
-(:func:`forestlpr_ros.preprocessing.ground.segment_ground`). Cost for the 200 x 200 nodes
-of a 60 m submap: ~5 ms. What it gives against the library is measured by
+(:func:`forestlpr_ros.preprocessing.ground.segment_ground`). Cost for the 196 x 198 nodes
+of a 60 m submap: ~15 ms on a 2 GHz Xeon, about half of it numpy's per-call overhead at
+the coarse levels. What it gives against the library is measured by
 ``forestlpr bench preprocess`` (``ground_error_m``) and held by test/test_ground_grid.py.
 """
 

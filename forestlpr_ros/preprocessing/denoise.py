@@ -73,7 +73,7 @@ def _block_counts(points: np.ndarray, voxel_size: float) -> np.ndarray:
 def _voxel_index(column: np.ndarray, voxel_size: float) -> np.ndarray:
     """Cell index (N,) along one axis, ``int((c - min(c)) / voxel_size)`` in float64.
 
-    In place on one float64 copy of the column (fresh large arrays cost page faults);
+    In place on one float64 copy of the column (no further point-sized temporaries);
     int32 unless the index could exceed it.
     """
     values = column.astype(np.float64)

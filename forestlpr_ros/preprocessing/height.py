@@ -141,7 +141,7 @@ def heights_terrain(
     cell = config.terrain_cell
     # Centre (i, j) of the terrain grid sits at ((i + 0.5) cell, (j + 0.5) cell); the grid
     # spans the points' stencils and everything the ground within R can reach.
-    # In place where possible: each fresh array of the points' size costs page faults.
+    # In place where the formula allows: fewer fresh arrays of the points' size.
     scale = np.float32(1.0 / cell)
     tx = np.multiply(points[:, 0], scale, dtype=np.float32)
     ty = np.multiply(points[:, 1], scale, dtype=np.float32)
@@ -176,7 +176,8 @@ def heights_terrain(
     needed[1:, :] |= needed[:-1, :]
     grid, grid_valid = _grid_elevation(ground, (i0, j0), shape, needed, config)
     grid = grid.astype(np.float32).ravel()
-    h = _bilinear(_stencils(grid, cols), flat, tx, ty)
+    stencils = _stencils(grid, cols)
+    h = _bilinear(stencils, flat, tx, ty)
     np.subtract(points[:, 2], h, out=h, dtype=np.float32)
     valid = np.ones(len(points), dtype=bool)
     # Where a stencil has centres without ground, renormalise over the centres that have it.
@@ -190,7 +191,7 @@ def heights_terrain(
         )
         partial = np.flatnonzero(~full.ravel()[flat])
         sub = flat[partial]
-        numerator = _bilinear(_stencils(grid, cols), sub, tx[partial], ty[partial])
+        numerator = _bilinear(stencils, sub, tx[partial], ty[partial])
         weights = grid_valid.astype(np.float32).ravel()
         denominator = _bilinear(_stencils(weights, cols), sub, tx[partial], ty[partial])
         ok = denominator > 1e-6
@@ -202,7 +203,7 @@ def heights_terrain(
 
 
 def _stencils(values: np.ndarray, cols: int) -> np.ndarray:
-    """(H*W, 4) the values at a cell's four centres (v00, v10, v01, v11) of a flat (H, W) grid.
+    """The values at each cell's four centres, (H*W, 4): v00, v10, v01, v11 of a flat grid.
 
     One gather of a 16-byte row per point instead of four scattered ones (the grid is small,
     the points are many). Rows past the grid's end (never used by a point) hold zeros.
@@ -294,6 +295,8 @@ def _disc_sums(
     from scipy import fft
 
     per_cell = GROUND_BINS_PER_CELL
+    if per_cell != 2:
+        raise NotImplementedError('the spectrum fold below keeps every second sample')
     shift = per_cell // 2
     size = []
     for axis, count in enumerate(mass.shape):
