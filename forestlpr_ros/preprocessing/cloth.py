@@ -56,7 +56,7 @@ def lowest_raster(
     shape: tuple[int, int],
     resolution: float,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Lowest z (rows, cols) float32 per node, ``inf`` where empty, and each point's node (N,).
+    """Lowest z (rows, cols) float32 per node (``inf`` where empty), each point's node (N,) int32.
 
     A point belongs to the node ``int((x - x0) / r + 0.5)`` (CSF's rasterisation).
     """
@@ -72,14 +72,16 @@ def lowest_raster(
 
 
 def _node_index(values: np.ndarray, origin: float, inverse: float, count: int) -> np.ndarray:
-    """``int((v - origin) * inverse + 0.5)`` clipped to [0, count), in the dtype of ``values``.
+    """``int((v - origin) * inverse + 0.5)`` clipped to [0, count), as int32.
 
-    The same arithmetic as the expression, done in place on one temporary.
+    The same arithmetic as the expression (in the dtype of ``values``), done in place on
+    one temporary; int32 (a cloth has at most MAX_CLOTH_NODES nodes) converts, clips and
+    combines ~2x faster than int64 here.
     """
     scaled = np.subtract(values, origin)
     scaled *= inverse
     scaled += 0.5
-    index = scaled.astype(np.intp)
+    index = scaled.astype(np.int32)
     np.clip(index, 0, count - 1, out=index)
     return index
 
