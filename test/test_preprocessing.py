@@ -249,7 +249,7 @@ def test_voxel_counts_sorted_fallback_equals_the_dense_grid(monkeypatch):
 
 
 def test_row_selection_and_validation_fast_paths_keep_the_same_rows():
-    from forestlpr_ros.preprocessing.pipeline import _rows, validate_points
+    from forestlpr_ros.preprocessing.pipeline import _rows, _take_rows, validate_points
 
     rng = np.random.default_rng(4)
     points = rng.normal(0, 10, (5000, 4)).astype(np.float32)
@@ -258,6 +258,9 @@ def test_row_selection_and_validation_fast_paths_keep_the_same_rows():
         selected = _rows(array, mask[: len(array)])
         np.testing.assert_array_equal(selected, array[mask[: len(array)]])
         assert selected.dtype == array.dtype and selected.flags.c_contiguous
+        taken = _take_rows(array, np.flatnonzero(mask[: len(array)]))
+        np.testing.assert_array_equal(taken, selected)
+        assert taken.dtype == array.dtype and taken.flags.c_contiguous
     config = PreprocessConfig()
     np.testing.assert_array_equal(validate_points(points, config), points[:, :3])
     overflowing = points.copy()

@@ -135,7 +135,8 @@ class Preprocessor:
 
         segmentation = segment_ground(xyz, config.csf)
         timings.update(segmentation.timings_ms)
-        ground = _rows(xyz, segmentation.mask)
+        # The ground is ~10% of the points: gathering its indices beats a boolean pass.
+        ground = _take_rows(xyz, np.flatnonzero(segmentation.mask))
         counts['csf_candidates'] = segmentation.num_candidates
         counts['ground'] = len(ground)
         if len(ground) < config.min_ground_points:
@@ -158,9 +159,11 @@ class Preprocessor:
         start = time.perf_counter()
         with np.errstate(invalid='ignore'):
             keep = valid & (h > config.h_min) & (h < config.h_max)
-        out = _rows(above, keep)
+        # Indices once, for the rows and for h (a gather beats a second boolean pass).
+        kept = np.flatnonzero(keep)
+        out = _take_rows(above, kept)
         band_z = out[:, 2].copy()
-        out[:, 2] = np.compress(keep, h)
+        out[:, 2] = h.take(kept)
         counts['band'] = len(out)
         timings['band'] = _ms(start)
         if len(out) == 0:
@@ -194,6 +197,15 @@ def _rows(points: np.ndarray, mask: np.ndarray) -> np.ndarray:
         selected = points.view(row).reshape(-1)[mask]
         return selected.view(points.dtype).reshape(-1, points.shape[1])
     return np.compress(mask, points, axis=0)
+
+
+def _take_rows(points: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """``points[index]`` for an (N, C) array, as opaque rows where C-contiguous."""
+    if points.ndim == 2 and points.flags.c_contiguous and points.shape[1] > 0:
+        row = np.dtype((np.void, points.shape[1] * points.itemsize))
+        selected = points.view(row).reshape(-1).take(index)
+        return selected.view(points.dtype).reshape(-1, points.shape[1])
+    return points.take(index, axis=0)
 
 
 def _ms(start: float) -> float:
