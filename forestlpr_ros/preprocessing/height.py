@@ -311,17 +311,23 @@ def _disc_sums(
         )
         size.append(per_cell * fft.next_fast_len(-(-needed // per_cell), real=True))
     size = tuple(size)
-    product = fft.rfft2(np.stack([z_sum, mass]), size, workers=1)
+    grids = np.zeros((2, *size))
+    grids[0, : mass.shape[0], : mass.shape[1]] = z_sum
+    grids[1, : mass.shape[0], : mass.shape[1]] = mass
+    product = fft.rfft2(grids, workers=1)
     product *= _kernel_spectrum(size, half, step, radius, shift)
-    # Keep the samples 0, 2, 4, ... of each axis: fold the spectrum in two (the columns
-    # beyond the stored half come from the Hermitian symmetry of a real signal).
+    # Keep the samples 0, 2, 4, ... of each axis: fold the spectrum in two. Column k of the
+    # result adds column cols_half + k, which only the Hermitian symmetry of a real signal
+    # stores: conj of row -k0 (mod rows_half), column cols_half - k.
     rows_half, cols_half = size[0] // 2, size[1] // 2
     folded = product[:, :rows_half] + product[:, rows_half:]
-    mirrored = (-np.arange(rows_half)) % rows_half
-    kept = np.arange(cols_half // 2 + 1)
-    folded = folded[:, :, kept] + np.conj(folded[:, mirrored][:, :, cols_half - kept])
-    folded *= 0.25
-    return fft.irfft2(folded, (rows_half, cols_half), workers=1)
+    kept = cols_half // 2 + 1
+    mirror = np.conj(folded[:, :, cols_half : cols_half - kept : -1])
+    result = folded[:, :, :kept].copy()
+    result[:, 0] += mirror[:, 0]
+    result[:, 1:] += mirror[:, :0:-1]
+    result *= 0.25
+    return fft.irfft2(result, (rows_half, cols_half), workers=1)
 
 
 @functools.lru_cache(maxsize=8)
