@@ -219,6 +219,60 @@ def test_voxel_counts_match_brute_force():
     np.testing.assert_array_equal(counts, brute)
 
 
+def test_voxel_counts_on_a_forest_equal_a_count_over_sorted_cells():
+    """The dense grid and its box sums against 27 look-ups in the sorted occupied cells."""
+    points = forest_scene(80_000, seed=5).points  # float32, as the pipeline passes them
+    counts = voxel_neighbour_counts(points, 0.5)
+    xyz = points.astype(np.float64)
+    cells = ((xyz - xyz.min(axis=0)) * 2.0).astype(np.int64)
+    keys = (cells[:, 0] * 4096 + cells[:, 1]) * 4096 + cells[:, 2]
+    occupied, inverse, per_cell = np.unique(keys, return_inverse=True, return_counts=True)
+    block = np.zeros(len(occupied), dtype=np.int64)
+    for offset in np.ndindex(3, 3, 3):
+        di, dj, dk = np.array(offset) - 1
+        wanted = occupied + (di * 4096 + dj) * 4096 + dk
+        where = np.minimum(np.searchsorted(occupied, wanted), len(occupied) - 1)
+        hit = occupied[where] == wanted
+        block[hit] += per_cell[where[hit]]
+    np.testing.assert_array_equal(counts, block[inverse] - 1)
+
+
+def test_voxel_counts_sorted_fallback_equals_the_dense_grid(monkeypatch):
+    from forestlpr_ros.preprocessing import denoise
+
+    points = forest_scene(30_000, seed=6).points
+    dense = voxel_neighbour_counts(points, 0.5)
+    dense_mask = outlier_mask(points, DenoiseConfig())
+    monkeypatch.setattr(denoise, '_MAX_CELLS', 0)
+    np.testing.assert_array_equal(voxel_neighbour_counts(points, 0.5), dense)
+    np.testing.assert_array_equal(outlier_mask(points, DenoiseConfig()), dense_mask)
+
+
+def test_row_selection_and_validation_fast_paths_keep_the_same_rows():
+    from forestlpr_ros.preprocessing.pipeline import _rows, _take_rows, validate_points
+
+    rng = np.random.default_rng(4)
+    points = rng.normal(0, 10, (5000, 4)).astype(np.float32)
+    mask = rng.random(5000) < 0.6
+    for array in (points, points[:, :3], np.ascontiguousarray(points[:, :3]), points[:0]):
+        selected = _rows(array, mask[: len(array)])
+        np.testing.assert_array_equal(selected, array[mask[: len(array)]])
+        assert selected.dtype == array.dtype and selected.flags.c_contiguous
+        taken = _take_rows(array, np.flatnonzero(mask[: len(array)]))
+        np.testing.assert_array_equal(taken, selected)
+        assert taken.dtype == array.dtype and taken.flags.c_contiguous
+    config = PreprocessConfig()
+    np.testing.assert_array_equal(validate_points(points, config), points[:, :3])
+    overflowing = points.copy()
+    overflowing[7, :3] = 3e38  # finite values whose row sum overflows: dropped as before
+    np.testing.assert_array_equal(
+        validate_points(overflowing, config), np.delete(points[:, :3], 7, axis=0)
+    )
+    overflowing[8, 0] = 2001.0  # beyond max_extent
+    with pytest.raises(BadPointCloud, match='absurd extent'):
+        validate_points(overflowing, config)
+
+
 @pytest.mark.parametrize('num_points', [30_000, 80_000])
 def test_voxel_denoising_agrees_with_exact_statistical_outlier_removal(num_points):
     scene = forest_scene(num_points, seed=3)
@@ -317,7 +371,11 @@ def test_too_wide_cloud_is_refused_before_csf():
         simulate_cloth(points, config)
 
 
-def test_terrain_grid_fft_sums_equal_the_formula_on_ground_bins():
+@pytest.mark.parametrize(
+    'low, high', [(-4.0, 4.0), (-9.9, -3.0), (2.0, 9.9)], ids=['middle', 'low-edge', 'high-edge']
+)
+def test_terrain_grid_fft_sums_equal_the_formula_on_ground_bins(low, high):
+    """The folded circular FFT sums, also with ground up to the grid's edges (no margin)."""
     from forestlpr_ros.preprocessing.height import (
         GROUND_BINS_PER_CELL,
         _fine_ground_grid,
@@ -325,7 +383,7 @@ def test_terrain_grid_fft_sums_equal_the_formula_on_ground_bins():
     )
 
     rng = np.random.default_rng(7)
-    ground = np.column_stack([rng.uniform(-4, 4, (600, 2)), rng.normal(0, 0.3, 600)])
+    ground = np.column_stack([rng.uniform(low, high, (600, 2)), rng.normal(0, 0.3, 600)])
     config = HeightConfig()
     origin, shape = (-20, -20), (40, 40)  # centres at (i + 0.5) 0.5 m, i = -20 .. 19
     needed = np.ones(shape, dtype=bool)
@@ -344,5 +402,54 @@ def test_terrain_grid_fft_sums_equal_the_formula_on_ground_bins():
     expected = (w @ z_sum[bin_j, bin_i]) / np.where(near, w @ mass[bin_j, bin_i], 1)
     got = grid.ravel()
     np.testing.assert_allclose(got[near], expected[near], atol=1e-9)
-    # Centres beyond R grow the radius (up to 10 m): valid, and within the ground's range.
-    assert valid.all() and (np.abs(got[~near]) < 1.0).all() and (~near).sum() > 100
+    # Centres beyond R grow the radius (up to 10 m): the formula with radius growth on the
+    # bins (KD-tree); with ground at an edge, the far corners have none within 10 m.
+    bins = np.column_stack([bx, by, z_sum[bin_j, bin_i] / mass[bin_j, bin_i]])
+    centres = np.column_stack([cx.ravel(), cy.ravel()])[~near]
+    far, far_valid = ground_elevation(centres, bins, config, mass[bin_j, bin_i])
+    np.testing.assert_array_equal(valid.ravel()[~near] > 0, far_valid)
+    np.testing.assert_allclose(got[~near][far_valid], far[far_valid], atol=1e-9)
+    assert far_valid.sum() > 100 and far_valid.all() == ((low, high) == (-4.0, 4.0))
+
+
+def test_terrain_grid_far_centres_equal_the_kd_tree_formula_on_ground_bins():
+    """Centres with no ground within R: the ring sums equal the KD-tree radius growth."""
+    from forestlpr_ros.preprocessing.height import (
+        GROUND_BINS_PER_CELL,
+        _fine_ground_grid,
+        _grid_elevation,
+    )
+
+    rng = np.random.default_rng(11)
+    # Two ground patches with a gap between them, and a grid reaching well beyond both.
+    ground = np.concatenate(
+        [
+            np.column_stack([rng.uniform(-6, -2, (400, 2)), rng.normal(0.5, 0.3, 400)]),
+            np.column_stack([rng.uniform(5, 7, (150, 2)), rng.normal(-0.4, 0.2, 150)]),
+        ]
+    )
+    config = HeightConfig()
+    origin, shape = (-40, -40), (80, 80)  # centres from -19.75 m to 19.75 m
+    needed = np.ones(shape, dtype=bool)
+    grid, valid = _grid_elevation(ground, origin, shape, needed, config)
+    step = config.terrain_cell / GROUND_BINS_PER_CELL
+    mass, z_sum = _fine_ground_grid(ground, origin, shape, step)
+    bin_j, bin_i = np.nonzero(mass)
+    bins = np.column_stack(
+        [
+            (bin_i + origin[0] * GROUND_BINS_PER_CELL + 0.5) * step,
+            (bin_j + origin[1] * GROUND_BINS_PER_CELL + 0.5) * step,
+            z_sum[bin_j, bin_i] / mass[bin_j, bin_i],
+        ]
+    )
+    centre = (np.arange(80) - 40 + 0.5) * 0.5
+    cx, cy = np.meshgrid(centre, centre)
+    centres = np.column_stack([cx.ravel(), cy.ravel()])
+    nearest, _ = cKDTree(bins[:, :2]).query(centres)
+    far = nearest >= config.radius
+    expected, expected_valid = ground_elevation(centres[far], bins, config, mass[bin_j, bin_i])
+    assert far.sum() > 1000 and expected_valid.any() and not expected_valid.all()
+    np.testing.assert_array_equal(valid.ravel()[far] > 0, expected_valid)
+    np.testing.assert_allclose(
+        grid.ravel()[far][expected_valid], expected[expected_valid], atol=1e-9
+    )

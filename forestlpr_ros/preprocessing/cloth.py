@@ -28,8 +28,9 @@ same idea, written for a grid:
    the crop circle, shadows behind trunks), as CSF's copying of heights does.
 
 A point is ground when ``|z - C| < class_threshold`` (CSF's rule) with C at the point's node
-(:func:`forestlpr_ros.preprocessing.ground.segment_ground`). Cost for the 200 x 200 nodes
-of a 60 m submap: ~5 ms. What it gives against the library is measured by
+(:func:`forestlpr_ros.preprocessing.ground.segment_ground`). Cost for the 196 x 198 nodes
+of a 60 m submap: ~15 ms on a 2 GHz Xeon, about half of it numpy's per-call overhead at
+the coarse levels. What it gives against the library is measured by
 ``forestlpr bench preprocess`` (``ground_error_m``) and held by test/test_ground_grid.py.
 """
 
@@ -55,20 +56,34 @@ def lowest_raster(
     shape: tuple[int, int],
     resolution: float,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Lowest z (rows, cols) float32 per node, ``inf`` where empty, and each point's node (N,).
+    """Lowest z (rows, cols) float32 per node (``inf`` where empty), each point's node (N,) int32.
 
     A point belongs to the node ``int((x - x0) / r + 0.5)`` (CSF's rasterisation).
     """
     rows, cols = shape
     inverse = 1.0 / resolution
-    col = ((x - x0) * inverse + 0.5).astype(np.intp)
-    row = ((y - y0) * inverse + 0.5).astype(np.intp)
-    np.clip(col, 0, cols - 1, out=col)
-    np.clip(row, 0, rows - 1, out=row)
-    node = row * cols + col
+    col = _node_index(x, x0, inverse, cols)
+    node = _node_index(y, y0, inverse, rows)
+    node *= cols
+    node += col
     lowest = np.full(rows * cols, np.inf, dtype=np.float32)
     np.minimum.at(lowest, node, z.astype(np.float32, copy=False))
     return lowest.reshape(rows, cols), node
+
+
+def _node_index(values: np.ndarray, origin: float, inverse: float, count: int) -> np.ndarray:
+    """``int((v - origin) * inverse + 0.5)`` clipped to [0, count), as int32.
+
+    The same arithmetic as the expression (in the dtype of ``values``), done in place on
+    one temporary; int32 (a cloth has at most MAX_CLOTH_NODES nodes) converts, clips and
+    combines ~2x faster than int64 here.
+    """
+    scaled = np.subtract(values, origin)
+    scaled *= inverse
+    scaled += 0.5
+    index = scaled.astype(np.int32)
+    np.clip(index, 0, count - 1, out=index)
+    return index
 
 
 def settle(lowest: np.ndarray, lift: float) -> np.ndarray:
@@ -112,32 +127,87 @@ def _relax(cloth: np.ndarray, obstacle: np.ndarray, lift: float, iterations: int
 
     Beyond the edges the cloth is extended linearly, so that a plane is a fixed point right
     up to the border (a mirrored edge would be a ridge the membrane could not climb).
+
+    The update runs on the flattened padded grid: rows 1 .. H of a (H + 2, W + 2) buffer
+    are one contiguous run, and its four neighbours are the same run shifted by one row or
+    one element, so every operation is on contiguous 1-D arrays (~2x faster than 2-D
+    views). The two border columns inside that run get meaningless values, overwritten by
+    the edge extension before they are read; two buffers take turns, so nothing is copied.
+    Every node gets the same float32 operations in the same order as a 2-D formulation.
     """
     rows, cols = cloth.shape
     if rows < 2 or cols < 2:
         return cloth
-    padded = np.empty((rows + 2, cols + 2), dtype=np.float32)
-    inner = padded[1:-1, 1:-1]
-    neighbours = np.empty_like(cloth)
+    width = cols + 2
+    run = rows * width
+    # Zeros: the corners are never written and stay finite in the meaningless columns.
+    current = np.zeros((rows + 2, width), dtype=np.float32)
+    following = np.zeros_like(current)
+    current[1:-1, 1:-1] = cloth
+    bound = np.full((rows, width), np.inf, dtype=np.float32)
+    bound[:, 1:-1] = obstacle
+    bound = bound.ravel()
     lift32 = np.float32(lift)
     quarter = np.float32(0.25)
-    inner[...] = cloth
+    edges = _edge_extensions(rows, cols)
+    doubled = [np.empty(current[edge].shape, dtype=np.float32) for _, edge, _ in edges]
+    # Every view an iteration touches, made once per direction (buffer a -> b, b -> a):
+    # at the coarse levels the per-call overhead, not the arithmetic, is the cost.
+    passes = []
+    for source, target in ((current, following), (following, current)):
+        flat = source.ravel()
+        passes.append(
+            (
+                [
+                    (source[border], source[edge], source[inside], twice)
+                    for (border, edge, inside), twice in zip(edges, doubled)
+                ],
+                target.ravel()[width : width + run],
+                flat[:run],
+                flat[2 * width : 2 * width + run],
+                flat[width - 1 : width - 1 + run],
+                flat[width + 1 : width + 1 + run],
+                target[1:-1, 1:-1],
+                source[1:-1, 1:-1],
+            )
+        )
+    result = current
     for iteration in range(iterations):
-        np.subtract(2 * padded[1, 1:-1], padded[2, 1:-1], out=padded[0, 1:-1])
-        np.subtract(2 * padded[-2, 1:-1], padded[-3, 1:-1], out=padded[-1, 1:-1])
-        np.subtract(2 * padded[1:-1, 1], padded[1:-1, 2], out=padded[1:-1, 0])
-        np.subtract(2 * padded[1:-1, -2], padded[1:-1, -3], out=padded[1:-1, -1])
-        np.add(padded[:-2, 1:-1], padded[2:, 1:-1], out=neighbours)
-        neighbours += padded[1:-1, :-2]
-        neighbours += padded[1:-1, 2:]
+        extensions, neighbours, up, down, left, right, new, old = passes[iteration % 2]
+        for border, edge, inside, twice in extensions:
+            np.add(edge, edge, out=twice)  # 2 x, exactly
+            np.subtract(twice, inside, out=border)
+        np.add(up, down, out=neighbours)
+        neighbours += left
+        neighbours += right
         neighbours *= quarter
         neighbours += lift32
-        np.minimum(neighbours, obstacle, out=neighbours)
-        if iteration % 8 == 7:
-            moved = float(np.abs(neighbours - inner).max())
-            inner[...] = neighbours
-            if moved < TOLERANCE:
-                break
-        else:
-            inner[...] = neighbours
-    return inner.copy()
+        np.minimum(neighbours, bound, out=neighbours)
+        result = new
+        if iteration % 8 == 7 and float(np.abs(new - old).max()) < TOLERANCE:
+            break
+    return result.copy()
+
+
+def _edge_extensions(rows: int, cols: int) -> list[tuple[tuple, tuple, tuple]]:
+    """(border, edge, inside) indices of a (rows + 2, cols + 2) buffer: border = 2 edge - inside.
+
+    The first and last rows together as one strided view (rows 0 and rows + 1 from 1 and
+    rows, and 2 and rows - 1) where there are at least four rows; the columns one at a time
+    (a view two columns wide would make every operation's inner loop two elements long).
+    """
+    inner_rows = slice(1, rows + 1)
+    inner_cols = slice(1, cols + 1)
+    if rows >= 4:
+        row_triples = [
+            (slice(0, rows + 2, rows + 1), slice(1, rows + 1, rows - 1), slice(2, rows, rows - 3))
+        ]
+    else:
+        row_triples = [(0, 1, 2), (rows + 1, rows, rows - 1)]
+    extensions = [
+        ((border, inner_cols), (edge, inner_cols), (inside, inner_cols))
+        for border, edge, inside in row_triples
+    ]
+    for border, edge, inside in ((0, 1, 2), (cols + 1, cols, cols - 1)):
+        extensions.append(((inner_rows, border), (inner_rows, edge), (inner_rows, inside)))
+    return extensions
