@@ -75,12 +75,12 @@ policy:
   ratio_min_separation_m: 10.0
 verification:
   enabled: true
-  candidates: 3
-  rerank_top_k: 25
+  candidates: 5
+  rerank_top_k: 50
   rerank_cell: 1.0
   rerank_yaw_steps: 36
   rerank_max_shift: 4.0
-  rerank_min_correlation: 0.1
+  rerank_min_correlation: 0.08
   yaw_steps: 72
   icp_max_distance: 1.0
   icp_iterations: 30
@@ -95,10 +95,10 @@ verification:
   max_points: 20000
   icp_source_points: 2000
   min_points: 50
-  min_correlation: 0.13
+  min_correlation: 0.08
   fitness_distance: 0.3
   max_offset: 3.0
-  min_contrast: 0.015
+  min_contrast: 0.02
   highpass_m: 2.0
   registration: yaw
 node:

@@ -370,10 +370,10 @@ class VerificationConfig:
         True, '', 'geometric verification (BEV correlation + ICP) of candidates'
     )
     candidates: int = live_setting(
-        3, '[1, 100]', 'matches verified, nearest first, until one is accepted'
+        5, '[1, 100]', 'matches verified, nearest first, until one is accepted'
     )
     rerank_top_k: int = live_setting(
-        25, '[0, inf)', 'nearest matches re-ranked by band-image correlation (0: off)'
+        50, '[0, inf)', 'nearest matches re-ranked by band-image correlation (0: off)'
     )
     rerank_cell: float = live_setting(1.0, '(0, inf)', 'cell size of the re-ranking (m)')
     rerank_yaw_steps: int = live_setting(36, '[4, inf)', 'yaws tried by the re-ranking')
@@ -381,7 +381,7 @@ class VerificationConfig:
         4.0, '[0, inf)', 'largest shift the re-ranking searches (m)'
     )
     rerank_min_correlation: float = live_setting(
-        0.1, '[0, 1]', 're-ranked candidates below this are not verified'
+        0.08, '[0, 1]', 're-ranked candidates below this are not verified'
     )
     yaw_steps: int = live_setting(72, '[4, 3600]', 'yaw hypotheses tried by the BEV correlation')
     icp_max_distance: float = live_setting(1.0, '(0, 100]', 'ICP correspondence distance (m)')
@@ -414,7 +414,7 @@ class VerificationConfig:
         50, '[1, 1e8]', 'fewer points than this: the pair cannot be verified'
     )
     min_correlation: float = live_setting(
-        0.13, '[0, 1]', 'reject below this (high-passed) BEV correlation'
+        0.08, '[0, 1]', 'reject below this (high-passed) BEV correlation'
     )
     fitness_distance: float = live_setting(
         0.3, '(0, inf)', 'a query point within this of a match point fits (m)'
@@ -423,7 +423,7 @@ class VerificationConfig:
         3.0, '(0, inf)', 'reject a verified horizontal offset above this (m)'
     )
     min_contrast: float = live_setting(
-        0.015, '[-1, 1]', 'reject a pose whose fitness is not this far above its neighbours'
+        0.02, '[-1, 1]', 'reject a pose whose fitness is not this far above its neighbours'
     )
     highpass_m: float = live_setting(
         2.0, '[0, inf)', 'sigma of the blur removed from band images before correlation (m)'

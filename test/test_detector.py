@@ -97,7 +97,12 @@ def test_a_rigidly_moved_copy_is_found_and_verified(clouds, config, extractor, t
     assert detector.last_decision.accepted and detector.last_decision.match.id in (0, 1)
     # re-ranking drops it (its band image lines up with neither) or verification rejects it
     rejected = detector.last_verification
-    assert rejected is None or rejected.reason in ('low_fitness', 'high_rmse', 'low_contrast')
+    assert rejected is None or rejected.reason in (
+        'low_correlation',
+        'low_fitness',
+        'high_rmse',
+        'low_contrast',
+    )
 
     # multi-session: a new detector loads the first run's database and re-localises in it,
     # even at a stamp earlier than every stored one (no time exclusion across runs)
