@@ -293,3 +293,18 @@ def test_a_revisit_has_a_fitness_peak_at_its_pose(world):
     match = default.prepare(*world.submap((0.0, 0.0), 0.0, seed=1)[:3])
     result = default.verify(default.prepare(*world.submap((2.5, -1.5), 0.7, seed=2)[:3]), match)
     assert result.accepted and result.contrast > 2 * default.config.min_contrast
+
+
+def test_yaw_only_fit_recovers_a_level_motion_and_keeps_roll_and_pitch_zero():
+    from forestlpr_ros.loop_closure.verification import _rigid_fit
+
+    rng = np.random.default_rng(5)
+    source = rng.uniform(-10.0, 10.0, (500, 3))
+    truth = yaw_transform(0.4, (1.5, -2.0, 0.3))
+    target = source @ truth[:3, :3].T + truth[:3, 3]
+    np.testing.assert_allclose(_rigid_fit(source, target, yaw_only=True), truth, atol=1e-9)
+    tilted = target.copy()
+    tilted[:, 2] += 0.05 * source[:, 0]  # a small tilt the level fit must not follow
+    fit = _rigid_fit(source, tilted, yaw_only=True)
+    np.testing.assert_allclose(fit[2, :3], [0.0, 0.0, 1.0], atol=1e-12)
+    assert not np.allclose(_rigid_fit(source, tilted)[2, :3], [0.0, 0.0, 1.0], atol=1e-3)

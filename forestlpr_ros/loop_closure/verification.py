@@ -634,17 +634,24 @@ class GeometricVerifier:
                 break
         return np.linalg.inv(query_T_match)
 
-    def _band_fitness(
-        self, query: SubmapGeometry, match: SubmapGeometry, transform: np.ndarray
-    ) -> tuple[float, float]:
-        """(fitness, rmse) of the match's band sample moved into the query frame by
-        inv(``transform``) against the query's tree (see :meth:`_quality`)."""
-        config = self.config
+    def _band_gaps(
+        self, query: SubmapGeometry, match: SubmapGeometry, transform: np.ndarray, bound: float
+    ) -> np.ndarray:
+        """(F,) distance of each point of the match's band sample, moved into the query frame
+        by inv(``transform``), to the query's nearest point (inf beyond ``bound``)."""
         query_T_match = np.linalg.inv(transform)
         band = self._fitness_sample(match)
         moved = band @ query_T_match[:3, :3].T + query_T_match[:3, 3]
-        gap, _ = self._tree(query).query(moved, k=1, distance_upper_bound=config.icp_max_distance)
-        fitness = float(np.mean(gap <= config.fitness_distance)) if len(band) else 0.0
+        return self._tree(query).query(moved, k=1, distance_upper_bound=bound)[0]
+
+    def _band_fitness(
+        self, query: SubmapGeometry, match: SubmapGeometry, transform: np.ndarray
+    ) -> tuple[float, float]:
+        """(fitness, rmse) of the match's band sample against the query's tree at
+        ``transform`` (see :meth:`_quality`)."""
+        config = self.config
+        gap = self._band_gaps(query, match, transform, config.icp_max_distance)
+        fitness = float(np.mean(gap <= config.fitness_distance)) if len(gap) else 0.0
         close = gap[np.isfinite(gap)]
         rmse = float(np.sqrt(np.mean(close**2))) if len(close) else float('inf')
         return fitness, rmse
@@ -679,15 +686,9 @@ class GeometricVerifier:
     ) -> float:
         """The fitness of :meth:`_band_fitness` alone: the KD-tree search stops at
         ``fitness_distance`` instead of ``icp_max_distance`` (no RMSE needed), 2-3x faster."""
-        query_T_match = np.linalg.inv(transform)
-        band = self._fitness_sample(match)
-        if not len(band):
-            return 0.0
-        moved = band @ query_T_match[:3, :3].T + query_T_match[:3, 3]
-        gap, _ = self._tree(query).query(
-            moved, k=1, distance_upper_bound=self.config.fitness_distance * (1 + 1e-9)
-        )
-        return float(np.mean(gap <= self.config.fitness_distance))
+        distance = self.config.fitness_distance
+        gap = self._band_gaps(query, match, transform, distance * (1 + 1e-9))
+        return float(np.mean(gap <= distance)) if len(gap) else 0.0
 
     def _quality(
         self, query: SubmapGeometry, match: SubmapGeometry, transform: np.ndarray
