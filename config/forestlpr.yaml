@@ -54,6 +54,7 @@ model:
   - 7
   - 12
   output_dim: 512
+  pooling: gem
   gem_p: 3.0
 database:
   index: flat
@@ -101,6 +102,7 @@ verification:
   min_contrast: 0.02
   highpass_m: 2.0
   registration: yaw
+  workers: 0
 node:
   submap_topic: submap
   odom_topic: ''

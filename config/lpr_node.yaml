@@ -57,6 +57,7 @@ lpr_node:
       min_contrast: 0.02
       highpass_m: 2.0
       registration: yaw
+      workers: 0
     node:
       submap_topic: submap
       odom_topic: ''

@@ -188,6 +188,8 @@ class ModelConfig:
     convolutional stem with the same token grid (forestlpr_ros.model.network.ConvStem);
     ``'polar'``: tokens on rings x sectors, positions by ring and circular sector offset, so
     the descriptor is invariant to yaw (forestlpr_ros.model.network.PolarStem).
+    ``pooling='rings'`` (polar stem only) adds a per-ring summary of the patch tokens to the
+    paper's GeM aggregation (forestlpr_ros.model.network.RingPooling).
     """
 
     WHERE: ClassVar[str] = 'model'
@@ -210,6 +212,9 @@ class ModelConfig:
         (2, 7, 12), '', 'ViT layers whose tokens are concatenated (1-based)'
     )
     output_dim: int = setting(1024, '[1, 16384]', 'descriptor dimension D')
+    pooling: Literal['gem', 'rings'] = setting(
+        'gem', '', "aggregation: the paper's GeM, or GeM plus per-ring token summaries (polar)"
+    )
     gem_p: float = setting(3.0, '[0.1, 100]', 'GeM pooling exponent')
 
     def __post_init__(self) -> None:
@@ -224,6 +229,10 @@ class ModelConfig:
             'model.embed_dim must be a multiple of model.num_heads',
         )
         require(len(self.levels) >= 1, 'model.levels must name at least one layer')
+        require(
+            self.pooling == 'gem' or self.stem == 'polar',
+            "model.pooling 'rings' needs model.stem 'polar' (tokens on rings x sectors)",
+        )
         require(
             all(1 <= level <= self.depth for level in self.levels),
             f'model.levels must lie in [1, depth={self.depth}], got {self.levels!r}',
@@ -430,6 +439,9 @@ class VerificationConfig:
     )
     registration: Literal['yaw', 'full'] = live_setting(
         'yaw', '', 'ICP rotation: about z only (level submaps) or roll, pitch and yaw'
+    )
+    workers: int = live_setting(
+        0, '[0, 1024]', 'threads of its KD-tree queries and FFTs (0: every core)'
     )
 
     def __post_init__(self) -> None:

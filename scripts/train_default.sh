@@ -165,9 +165,10 @@ levers() {  # LEVER_ORDER picks some (two invocations may run side by side)
 # 20 places x 2 views, BEV augmentation, DeiT's patch embedding (the convolutional stem hurt:
 # held-out intra R@1 25 vs 39); on every finished world.
 CAMPAIGN_STEM=${CAMPAIGN_STEM:-patch}  # model.stem of the campaign's model
+CAMPAIGN_POOLING=${CAMPAIGN_POOLING:-gem}  # model.pooling (rings: polar stem only)
 CAMPAIGN_OUT=${CAMPAIGN_OUT:-$RUNS/campaign}
 CAMPAIGN_HP=(--loss multi_similarity --batch-size 20 --stage2-batch-size 8 --views-per-place 2
-  "${AUGMENT[@]}" --set model.stem="$CAMPAIGN_STEM"
+  "${AUGMENT[@]}" --set model.stem="$CAMPAIGN_STEM" --set model.pooling="$CAMPAIGN_POOLING"
   --lr-stage1 1e-4 --lr-stage2 5e-5 --positive-iou 0.5 --voxel-size 2.0
   --train-set positive_search_radius=5.0 --negative-distance 25
   --mining-refresh-steps 50 --train-set mining_max_samples=400

@@ -301,6 +301,27 @@ def test_polar_stem_descriptor_is_unchanged_by_a_quarter_turn(variant):
         assert (patch(turned) - patch(slices)).abs().max() > 1e-3
 
 
+def test_ring_pooling_is_unchanged_by_a_quarter_turn_and_starts_as_the_gem_model():
+    """The per-ring summaries are cyclic-shift invariant; their projection starts at zero,
+    so a model initialised from a GeM checkpoint gives that checkpoint's descriptors."""
+    from forestlpr_ros.training.trainer import transfer_weights
+
+    rings = build_model(tiny('single', stem='polar', pooling='rings'), 5, seed=0).eval()
+    gem = build_model(tiny('single', stem='polar'), 5, seed=1).eval()
+    slices = bev_batch(2, 5, 32)
+    with torch.no_grad():
+        gem.azimuth_bias.azimuth.normal_(0.0, 1.0)
+        transfer_weights(gem, rings)
+        torch.testing.assert_close(rings(slices), gem(slices), rtol=0, atol=1e-6)
+        rings.ring_projection.weight.normal_(0.0, 1.0)
+        moved = rings(slices)
+        assert (moved - gem(slices)).abs().max() > 1e-3
+        turned = torch.rot90(slices, 1, dims=(2, 3))
+        torch.testing.assert_close(rings(turned), moved, rtol=0, atol=2e-5)
+    with pytest.raises(BadConfig, match='model.pooling'):
+        tiny(pooling='rings')
+
+
 def test_polar_image_rows_are_rings_and_a_turn_shifts_its_columns():
     from forestlpr_ros.model.network import PolarStem
 

@@ -234,7 +234,12 @@ def _half_spectrum_weights(length: int) -> np.ndarray:
 
 
 def _spectra(
-    images: np.ndarray, length: int, sigma_cells: float = 0.0, *, conjugate: bool = True
+    images: np.ndarray,
+    length: int,
+    sigma_cells: float = 0.0,
+    *,
+    conjugate: bool = True,
+    workers: int = 1,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(rfft2 spectra (A, L, L//2+1) complex64, norms (A,)) of images (A,n,n) zero-padded
     to L, high-passed by :func:`_highpass` (conjugated: the query side of a correlation).
@@ -242,7 +247,8 @@ def _spectra(
     precision: the scores are compared with thresholds of two decimals, and it halves the
     time of every transform and product (measured on a Skylake Xeon)."""
     images = np.asarray(images, dtype=np.float32)
-    spectra = scipy.fft.rfft2(images, s=(length, length)) * _highpass(length, sigma_cells)
+    spectra = scipy.fft.rfft2(images, s=(length, length), workers=workers)
+    spectra *= _highpass(length, sigma_cells)
     power = (spectra.real.astype(np.float64) ** 2 + spectra.imag.astype(np.float64) ** 2) * (
         _half_spectrum_weights(length)
     )
@@ -272,6 +278,7 @@ def _correlate(
     target: np.ndarray,
     max_shift: int,
     sigma_cells: float = 0.0,
+    workers: int = 1,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Best shift of each rotated query image onto ``target`` by FFT cross-correlation.
 
@@ -285,11 +292,11 @@ def _correlate(
     n = target.shape[0]
     length = _correlation_length(n, max_shift)
     if not isinstance(rotated, tuple):
-        rotated = _spectra(rotated, length, sigma_cells)
+        rotated = _spectra(rotated, length, sigma_cells, workers=workers)
     spectrum_q, q_norms = rotated
     count = len(spectrum_q)
     spectrum_t, t_norm = _spectra(target[None], length, sigma_cells, conjugate=False)
-    corr = scipy.fft.irfft2(spectrum_t * spectrum_q, s=(length, length))
+    corr = scipy.fft.irfft2(spectrum_t * spectrum_q, s=(length, length), workers=workers)
     shifts = np.arange(-max_shift, max_shift + 1)
     window = corr[:, shifts % length][:, :, shifts % length]  # (A, W, W), by shift value
     width = len(shifts)
@@ -314,7 +321,11 @@ def _correlate(
 
 
 def _best_correlations(
-    rotated: np.ndarray, targets: np.ndarray, max_shift: int, sigma_cells: float = 0.0
+    rotated: np.ndarray,
+    targets: np.ndarray,
+    max_shift: int,
+    sigma_cells: float = 0.0,
+    workers: int = 1,
 ) -> np.ndarray:
     """max over angles and shifts |s_i| <= max_shift of the normalised correlation of the
     rotated query images (A,n,n) with each target (K,n,n), all high-passed by
@@ -324,8 +335,8 @@ def _best_correlations(
     6x less time for the re-ranking's 36 angles x 25 targets at +-4 cells)."""
     count, n, _ = rotated.shape
     length = _correlation_length(n, max_shift)
-    spectrum_q, q_norms = _spectra(rotated, length, sigma_cells)
-    spectrum_t, t_norms = _spectra(targets, length, sigma_cells, conjugate=False)
+    spectrum_q, q_norms = _spectra(rotated, length, sigma_cells, workers=workers)
+    spectrum_t, t_norms = _spectra(targets, length, sigma_cells, conjugate=False, workers=workers)
     rows, columns = _shift_bases(length, max_shift)
     half = length // 2 + 1
     # (L, A, M): the frequency row first, so one product per target covers every angle
@@ -374,6 +385,12 @@ class GeometricVerifier:
     def __init__(self, config: VerificationConfig | None = None, bev: BevConfig | None = None):
         self.config = config if config is not None else VerificationConfig()
         self.bev = bev if bev is not None else BevConfig()
+
+    @property
+    def workers(self) -> int:
+        """Threads of the KD-tree queries and FFTs (``verification.workers``; 0 -> -1, every
+        core, as scipy counts them)."""
+        return self.config.workers or -1
 
     # -- preparing ------------------------------------------------------------------------
 
@@ -469,7 +486,9 @@ class GeometricVerifier:
         if key not in query._cache:
             rotated = rotated_band_images(*self._cells(query, cell), angles, self.bev.size, cell)
             length = _correlation_length(rotated.shape[1], max_shift)
-            query._cache[key] = _spectra(rotated, length, self.config.highpass_m / cell)
+            query._cache[key] = _spectra(
+                rotated, length, self.config.highpass_m / cell, workers=self.workers
+            )
         return query._cache[key]
 
     # -- stage 1: yaw and translation from BEV ------------------------------------------
@@ -489,6 +508,7 @@ class GeometricVerifier:
             self._image(match, coarse),
             max_shift,
             config.highpass_m / coarse,
+            self.workers,
         )
         # Refine the best few coarse peaks at the BEV resolution with finer angles.
         fine = self.bev.resolution
@@ -498,7 +518,7 @@ class GeometricVerifier:
         rotated = rotated_band_images(*self._cells(query, fine), local, size, fine)
         fine_shift = int(np.ceil(config.max_translation / fine))
         f_scores, f_shifts = _correlate(
-            rotated, self._image(match, fine), fine_shift, config.highpass_m / fine
+            rotated, self._image(match, fine), fine_shift, config.highpass_m / fine, self.workers
         )
         b = int(np.argmax(f_scores))
         score, yaw, translation = float(f_scores[b]), float(local[b]), f_shifts[b] * fine
@@ -524,7 +544,9 @@ class GeometricVerifier:
         angles = 2 * np.pi * np.arange(config.rerank_yaw_steps) / config.rerank_yaw_steps
         rotated = rotated_band_images(*self._cells(query, cell), angles, self.bev.size, cell)
         max_shift = int(np.ceil(config.rerank_max_shift / cell))
-        return _best_correlations(rotated, np.stack(images), max_shift, config.highpass_m / cell)
+        return _best_correlations(
+            rotated, np.stack(images), max_shift, config.highpass_m / cell, self.workers
+        )
 
     # -- stage 2 and 3 ------------------------------------------------------------------
 
@@ -635,14 +657,24 @@ class GeometricVerifier:
         return np.linalg.inv(query_T_match)
 
     def _band_gaps(
-        self, query: SubmapGeometry, match: SubmapGeometry, transform: np.ndarray, bound: float
+        self,
+        query: SubmapGeometry,
+        match: SubmapGeometry,
+        transforms: Sequence[np.ndarray],
+        bound: float,
     ) -> np.ndarray:
-        """(F,) distance of each point of the match's band sample, moved into the query frame
-        by inv(``transform``), to the query's nearest point (inf beyond ``bound``)."""
-        query_T_match = np.linalg.inv(transform)
+        """(T, F) distance of each point of the match's band sample, moved into the query
+        frame by inv(each transform), to the query's nearest point (inf beyond ``bound``):
+        one KD-tree search for all of them, on every worker."""
         band = self._fitness_sample(match)
-        moved = band @ query_T_match[:3, :3].T + query_T_match[:3, 3]
-        return self._tree(query).query(moved, k=1, distance_upper_bound=bound)[0]
+        moved = []
+        for transform in transforms:
+            query_T_match = np.linalg.inv(transform)
+            moved.append(band @ query_T_match[:3, :3].T + query_T_match[:3, 3])
+        gaps = self._tree(query).query(
+            np.concatenate(moved), k=1, distance_upper_bound=bound, workers=self.workers
+        )[0]
+        return gaps.reshape(len(transforms), len(band))
 
     def _band_fitness(
         self, query: SubmapGeometry, match: SubmapGeometry, transform: np.ndarray
@@ -650,7 +682,7 @@ class GeometricVerifier:
         """(fitness, rmse) of the match's band sample against the query's tree at
         ``transform`` (see :meth:`_quality`)."""
         config = self.config
-        gap = self._band_gaps(query, match, transform, config.icp_max_distance)
+        gap = self._band_gaps(query, match, [transform], config.icp_max_distance)[0]
         fitness = float(np.mean(gap <= config.fitness_distance)) if len(gap) else 0.0
         close = gap[np.isfinite(gap)]
         rmse = float(np.sqrt(np.mean(close**2))) if len(close) else float('inf')
@@ -679,16 +711,19 @@ class GeometricVerifier:
                 shift = np.eye(4)
                 shift[axis, 3] = sign * CONTRAST_SHIFT_M
                 nearby.append(shift @ transform)
-        return fitness - max(self._fitness_only(query, match, t) for t in nearby)
+        return fitness - float(np.max(self._fitness_only(query, match, nearby)))
 
     def _fitness_only(
-        self, query: SubmapGeometry, match: SubmapGeometry, transform: np.ndarray
-    ) -> float:
-        """The fitness of :meth:`_band_fitness` alone: the KD-tree search stops at
-        ``fitness_distance`` instead of ``icp_max_distance`` (no RMSE needed), 2-3x faster."""
+        self, query: SubmapGeometry, match: SubmapGeometry, transforms: Sequence[np.ndarray]
+    ) -> np.ndarray:
+        """(T,) the fitness of :meth:`_band_fitness` alone at each transform: the KD-tree
+        search stops at ``fitness_distance`` instead of ``icp_max_distance`` (no RMSE
+        needed), 2-3x faster."""
         distance = self.config.fitness_distance
-        gap = self._band_gaps(query, match, transform, distance * (1 + 1e-9))
-        return float(np.mean(gap <= distance)) if len(gap) else 0.0
+        gap = self._band_gaps(query, match, transforms, distance * (1 + 1e-9))
+        if not gap.shape[1]:
+            return np.zeros(len(transforms))
+        return np.mean(gap <= distance, axis=1)
 
     def _quality(
         self, query: SubmapGeometry, match: SubmapGeometry, transform: np.ndarray
@@ -714,12 +749,16 @@ class GeometricVerifier:
         fitness, rmse = self._band_fitness(query, match, transform)
         source = self._icp_source(match)
         moved = source @ query_T_match[:3, :3].T + query_T_match[:3, 3]
-        gap, nearest = tree.query(moved, k=1, distance_upper_bound=config.icp_max_distance / 2)
+        gap, nearest = tree.query(
+            moved, k=1, distance_upper_bound=config.icp_max_distance / 2, workers=self.workers
+        )
         inliers = np.isfinite(gap)
         if inliers.sum() < 6:
             return fitness, rmse, np.eye(6) * 1e6
         query_xyz = query.points[:, :3].astype(np.float64)
-        normals = _surface_normals(query_xyz, tree, nearest[inliers], config.normal_radius)
+        normals = _surface_normals(
+            query_xyz, tree, nearest[inliers], config.normal_radius, workers=self.workers
+        )
         rotation, shift = transform[:3, :3], transform[:3, 3]
         p = query_xyz[nearest[inliers]] @ rotation.T + shift
         q = source[inliers]
@@ -754,13 +793,20 @@ def _rigid_fit(source: np.ndarray, target: np.ndarray, *, yaw_only: bool = False
 
 
 def _surface_normals(
-    points: np.ndarray, tree: cKDTree, indices: np.ndarray, radius: float, neighbours: int = 12
+    points: np.ndarray,
+    tree: cKDTree,
+    indices: np.ndarray,
+    radius: float,
+    neighbours: int = 12,
+    workers: int = 1,
 ) -> np.ndarray:
     """(M,3) unit normals at ``points[indices]``: the least-variance direction of each
     one's ``neighbours`` nearest points within ``radius`` (fewer when fewer are that near)."""
     unique, inverse = np.unique(indices, return_inverse=True)
     k = min(neighbours, len(points))
-    distance, nearest = tree.query(points[unique], k=k, distance_upper_bound=radius)
+    distance, nearest = tree.query(
+        points[unique], k=k, distance_upper_bound=radius, workers=workers
+    )
     valid = np.isfinite(distance.reshape(len(unique), k))
     nearest = np.where(valid, nearest.reshape(len(unique), k), unique[:, None])
     neighbourhood = points[nearest]  # (U, k, 3); missing neighbours repeat the point itself

@@ -44,6 +44,8 @@ on the circular sector offset (:class:`CircularAzimuthBias`), so the network sti
 which sectors are neighbours. A rotation by a whole number of sectors is then a cyclic
 shift of the tokens, which changes no token's ring, no pair's offset and no pooled value:
 the descriptor is unchanged. Rotations in between move content within a sector only.
+``pooling='rings'`` (polar only) adds :class:`RingPooling`'s per-ring summaries through a
+second projection that starts at zero: ``G = L2Norm(L2Norm(G*) W_g + L2Norm(R) W_r)``.
 
 Variants (``config.variant``, paper Table 4 ablation):
 
@@ -123,6 +125,46 @@ class GeM(nn.Module):
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         p = self.p
         return tokens.clamp(min=self.eps).pow(p).mean(dim=1).pow(1.0 / p)
+
+
+class RingPooling(nn.Module):
+    """Per-ring summaries of ring-major polar patch tokens ``(B, R * S, F)`` -> ``(B, R * E)``.
+
+    GeM over every patch keeps *what* is in the submap and forgets *where*: two places with
+    the same trees at other ranges look alike. Scan Context keeps the range (its ring key);
+    this does the same with learned features: a shared linear map reduces each token to
+    ``reduced`` channels, then per ring and channel the mean and maximum over the sectors and
+    the magnitudes of the first ``frequencies`` circular harmonics over the sectors (how the
+    feature varies around the ring, not where it starts). A cyclic shift of the sectors (a
+    yaw by whole sectors) changes none of them. ``E = reduced * (2 + frequencies)``.
+    """
+
+    def __init__(
+        self, token_dim: int, rings: int, sectors: int, reduced: int = 32, frequencies: int = 2
+    ) -> None:
+        super().__init__()
+        if frequencies > sectors // 2:
+            raise BadConfig(f'{frequencies!r} harmonics need at least {2 * frequencies} sectors')
+        self.rings, self.sectors, self.frequencies = rings, sectors, frequencies
+        self.reduce = nn.Linear(token_dim, reduced)
+        self.output_dim = rings * reduced * (2 + frequencies)
+
+    def forward(self, patches: torch.Tensor) -> torch.Tensor:
+        batch = patches.shape[0]
+        x = self.reduce(patches).reshape(batch, self.rings, self.sectors, -1)
+        parts = [x.mean(dim=2), x.amax(dim=2)]
+        if self.frequencies:
+            angle = torch.arange(self.sectors, device=x.device, dtype=torch.float32)
+            angle = angle * (2.0 * math.pi / self.sectors)
+            k = torch.arange(1, self.frequencies + 1, device=x.device, dtype=torch.float32)
+            phase = k[:, None] * angle[None, :]  # (K, S)
+            cos = torch.cos(phase).to(x.dtype) / self.sectors
+            sin = torch.sin(phase).to(x.dtype) / self.sectors
+            real = torch.einsum('ks,brsc->brkc', cos, x)
+            imag = torch.einsum('ks,brsc->brkc', sin, x)
+            magnitude = (real.square() + imag.square() + 1e-12).sqrt()
+            parts.append(magnitude.flatten(2))
+        return torch.cat(parts, dim=-1).flatten(1)
 
 
 def merge_slices(slices: torch.Tensor) -> torch.Tensor:
@@ -313,6 +355,13 @@ class ForestLPR(nn.Module):
             self.interaction = None
         self.gem = GeM(config.gem_p)
         self.projection = nn.Linear(3 * token_dim, config.output_dim, bias=False)  # W_g
+        self.ring_pooling: RingPooling | None = None
+        if config.pooling == 'rings':
+            side = config.image_size // config.patch_size
+            self.ring_pooling = RingPooling(token_dim, side, side)
+            # from zero: a model initialised from a GeM checkpoint starts as that model
+            self.ring_projection = nn.Linear(self.ring_pooling.output_dim, config.output_dim, bias=False)
+            nn.init.zeros_(self.ring_projection.weight)
 
     @property
     def output_dim(self) -> int:
@@ -383,7 +432,11 @@ class ForestLPR(nn.Module):
         """Fused tokens ``(B, T, F)`` -> ``G`` ``(B, D)`` (paper Eq. 5-6)."""
         global_feature = torch.cat([tokens[:, 0], tokens[:, 1], self.gem(tokens[:, 2:])], dim=-1)
         global_feature = F.normalize(global_feature, dim=-1)
-        return F.normalize(self.projection(global_feature), dim=-1)
+        descriptor = self.projection(global_feature)
+        if self.ring_pooling is not None:
+            rings = F.normalize(self.ring_pooling(tokens[:, 2:]), dim=-1)
+            descriptor = descriptor + self.ring_projection(rings)
+        return F.normalize(descriptor, dim=-1)
 
     def forward(self, slices: torch.Tensor) -> torch.Tensor:
         self._check_input(slices)
