@@ -178,7 +178,7 @@ def test_a_rejected_top1_gives_way_to_the_next_candidates(clouds, extractor):
     )
     matches = [Match(4, 0.1, 0), Match(2, 0.2, 0), Match(7, 0.35, 0), Match(1, 0.25, 0)]
     chosen = detector._verification_candidates(matches[0], matches)
-    assert [m.id for m in chosen] == [4, 2, 1]
+    assert [(m.id, yaw) for m, yaw in chosen] == [(4, None), (2, None), (1, None)]
     with pytest.raises(BadConfig, match='verification.candidates'):
         make_config(**{'verification.candidates': 0})
 
@@ -211,7 +211,8 @@ def test_reranking_puts_the_place_that_lines_up_first(clouds, extractor):
     # the descriptor ranks the other place first: re-ranking by band correlation swaps them
     matches = [Match(0, 0.01, 0), Match(1, 0.02, SECOND)]
     chosen = detector._verification_candidates(matches[0], matches, query.geometry)
-    assert [m.id for m in chosen] == [1]
+    assert [m.id for m, _ in chosen] == [1]
+    assert abs(np.angle(np.exp(1j * (chosen[0][1] - 0.25)))) < np.radians(10)  # its turn
     scores = detector.verifier.rerank_scores(
         query.geometry, [detector._rerank_image(0), detector._rerank_image(1)]
     )
@@ -221,7 +222,7 @@ def test_reranking_puts_the_place_that_lines_up_first(clouds, extractor):
         make_config(**{'verification.candidates': 1, 'verification.rerank_top_k': 0}),
         extractor=extractor,
     )._verification_candidates(matches[0], matches, query.geometry)
-    assert [m.id for m in plain] == [0]
+    assert [m.id for m, _ in plain] == [0]
     strict = with_overrides(detector.config, {'verification.rerank_min_correlation': 0.99})
     detector.config = strict
     assert detector._verification_candidates(matches[0], matches, query.geometry) == []

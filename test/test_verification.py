@@ -94,6 +94,26 @@ def test_recovers_a_known_transform_between_two_submaps(world, verifier, xy, yaw
     assert set(result.timings_ms) >= {'bev_ms', 'icp_ms', 'quality_ms', 'total_ms'}
 
 
+def test_the_reranking_yaw_leads_the_verification_to_the_same_pose(world):
+    """With the re-ranking's yaw only the fine search runs: the same pose as the whole
+    search within a centimetre, and a wrong hint cannot make a place of another."""
+    verifier = GeometricVerifier(VerificationConfig())
+    match_band, match_h, match_ground, match_pose = world.submap((0.0, 0.0), 0.0, seed=1)
+    query_band, query_h, query_ground, query_pose = world.submap((2.0, -1.0), 2.2, seed=2)
+    match = verifier.prepare(match_band, match_h, match_ground)
+    query = verifier.prepare(query_band, query_h, query_ground)
+    (score,), (yaw,) = verifier.rerank(query, [verifier.rerank_image(match)])
+    full = verifier.verify(query, match)
+    hinted = verifier.verify(query, match, yaw_hint=yaw)
+    truth = np.linalg.inv(match_pose) @ query_pose
+    assert score > 0.15 and abs(np.angle(np.exp(1j * (yaw - 2.2)))) < np.radians(10)
+    assert full.accepted and hinted.accepted
+    assert relative_error(hinted.transform, truth)[0] < 0.05
+    assert np.abs(hinted.transform - full.transform).max() < 0.01
+    assert hinted.timings_ms['bev_ms'] < full.timings_ms['bev_ms']
+    assert not verifier.verify(query, match, yaw_hint=yaw + np.pi / 2).accepted
+
+
 def test_band_given_as_heights_still_gives_the_full_pose(world, verifier):
     # what PreprocessResult provides: band (x, y, h) and raw ground; raw z is rebuilt
     def heights_only(band, heights, ground, pose):
@@ -189,7 +209,7 @@ def test_best_correlations_equal_the_whole_inverse_fft_at_the_searched_shifts():
     query_spectra = np.conj(np.fft.rfft2(rotated, s=(length, length)) * highpass)
     target_spectra = np.fft.rfft2(target, s=(length, length)) * highpass
     shifts = np.arange(-max_shift, max_shift + 1) % length
-    expected = []
+    expected, where = [], []
     for spectrum in target_spectra:
         corr = np.fft.irfft2(spectrum[None] * query_spectra, s=(length, length))
         window = corr[:, shifts][:, :, shifts].reshape(angles, -1)
@@ -197,9 +217,16 @@ def test_best_correlations_equal_the_whole_inverse_fft_at_the_searched_shifts():
             np.fft.irfft2(query_spectra * np.conj(query_spectra), s=(length, length))[:, 0, 0]
         )
         t_norm = np.sqrt(np.fft.irfft2(spectrum * np.conj(spectrum), s=(length, length))[0, 0])
-        expected.append((window.max(axis=1) / (q_norm * t_norm)).max())
-    scores = _best_correlations(rotated.astype(np.float32), target.astype(np.float32), 4, sigma)
+        normalised = window / (q_norm * t_norm)[:, None]
+        expected.append(normalised.max())
+        a, flat = np.unravel_index(int(np.argmax(normalised)), normalised.shape)
+        where.append((a, *np.divmod(flat, 2 * max_shift + 1)))
+    scores, angle_index, shift = _best_correlations(
+        rotated.astype(np.float32), target.astype(np.float32), 4, sigma
+    )
     np.testing.assert_allclose(scores, expected, atol=1e-5)
+    found = [(a, i + max_shift, j + max_shift) for a, (i, j) in zip(angle_index, shift)]
+    assert found == where
     assert np.ptp(scores) > 1e-3  # distinct targets, distinct scores: the test can fail
 
 

@@ -289,14 +289,14 @@ class LoopClosureDetector:
             if self.config.verification.enabled:
                 candidates = self._verification_candidates(best, matches, geometry)
                 tick = lap('rerank', tick)
-                for candidate in candidates:
+                for candidate, yaw_hint in candidates:
                     stored = self._geometry(candidate.id)
                     if stored is None:
                         logger.warning(
                             'entry %d has no stored geometry: cannot verify', candidate.id
                         )
                         continue
-                    verification = self.verifier.verify(geometry, stored)
+                    verification = self.verifier.verify(geometry, stored, yaw_hint=yaw_hint)
                     if verification.accepted:
                         closures.append(
                             _closure(query_id, stamp_ns, self.run_id, candidate, verification)
@@ -321,11 +321,13 @@ class LoopClosureDetector:
 
     def _verification_candidates(
         self, best: Match, matches: Sequence[Match], geometry: SubmapGeometry | None = None
-    ) -> list[Match]:
+    ) -> list[tuple[Match, float | None]]:
         """The accepted top-1 and the next nearest matches under the distance threshold; the
         first ``verification.rerank_top_k`` of them re-ranked by band-image correlation
         with ``geometry`` (the query's; None: no re-ranking), those below
-        ``rerank_min_correlation`` left out; at most ``verification.candidates`` in all."""
+        ``rerank_min_correlation`` left out; at most ``verification.candidates`` in all,
+        each with the re-ranking's yaw for the verification to refine (None: not re-ranked,
+        the verification searches every yaw)."""
         config = self.config.verification
         threshold = self.config.policy.distance_threshold
         ordered = [best, *[m for m in matches if m.id != best.id and m.distance < threshold]]
@@ -334,11 +336,14 @@ class LoopClosureDetector:
             images = [self._rerank_image(m.id) for m in pool]
             usable = [i for i, image in enumerate(images) if image is not None]
             scores = np.full(len(pool), -1.0)
-            scores[usable] = self.verifier.rerank_scores(geometry, [images[i] for i in usable])
+            yaws = np.zeros(len(pool))
+            scores[usable], yaws[usable] = self.verifier.rerank(
+                geometry, [images[i] for i in usable]
+            )
             order = np.argsort(-scores, kind='stable')
             order = order[scores[order] >= config.rerank_min_correlation]
-            ordered = [pool[i] for i in order]
-        return ordered[: config.candidates]
+            return [(pool[i], float(yaws[i])) for i in order[: config.candidates]]
+        return [(match, None) for match in ordered[: config.candidates]]
 
     def _rerank_image(self, entry_id: int) -> np.ndarray | None:
         """The entry's re-ranking image (cached; rebuilt from the stored geometry)."""

@@ -326,10 +326,11 @@ def _best_correlations(
     max_shift: int,
     sigma_cells: float = 0.0,
     workers: int = 1,
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """max over angles and shifts |s_i| <= max_shift of the normalised correlation of the
     rotated query images (A,n,n) with each target (K,n,n), all high-passed by
-    ``sigma_cells``: (K,) in [-1, 1]. The query spectra are computed once for all targets,
+    ``sigma_cells``: scores (K,) in [-1, 1], and where each is: the angle's index (K,) int
+    and the shift (K,2) int in cells (the convention of :func:`_correlate`). The query spectra are computed once for all targets,
     and only the (2 max_shift + 1)^2 shifts wanted are transformed back (two small matrix
     products, :func:`_shift_bases`, instead of a whole inverse FFT per angle and target:
     6x less time for the re-ranking's 36 angles x 25 targets at +-4 cells)."""
@@ -341,13 +342,20 @@ def _best_correlations(
     half = length // 2 + 1
     # (L, A, M): the frequency row first, so one product per target covers every angle
     by_row = np.ascontiguousarray(spectrum_q.transpose(1, 0, 2))
+    width = len(rows)
     scores = np.zeros(len(targets))
+    angle_index = np.zeros(len(targets), np.int64)
+    shift = np.zeros((len(targets), 2), np.int64)
     for k in range(len(targets)):
         product = (by_row * spectrum_t[k][:, None, :]).reshape(length, count * half)
         window = ((rows @ product).reshape(-1, half) @ columns).real  # (W*A, W)
-        best = window.reshape(len(rows), count, -1).max(axis=(0, 2))  # (A,)
-        scores[k] = float(np.max(best / np.maximum(q_norms * t_norms[k], 1e-12)))
-    return scores
+        window = window.reshape(width, count, width)
+        window /= np.maximum(q_norms * t_norms[k], 1e-12)[None, :, None]
+        si, a, sj = np.unravel_index(int(np.argmax(window)), window.shape)
+        scores[k] = float(window[si, a, sj])
+        angle_index[k] = a
+        shift[k] = (si - max_shift, sj - max_shift)
+    return scores, angle_index, shift
 
 
 def _elevation(ground: np.ndarray, query_xy: np.ndarray, neighbours: int = 8) -> np.ndarray:
@@ -494,14 +502,23 @@ class GeometricVerifier:
     # -- stage 1: yaw and translation from BEV ------------------------------------------
 
     def initial_guess(
-        self, query: SubmapGeometry, match: SubmapGeometry
+        self, query: SubmapGeometry, match: SubmapGeometry, yaw_hint: float | None = None
     ) -> tuple[float, np.ndarray, float]:
-        """(yaw rad, translation (2,) m, correlation) from the BEV rotational search."""
+        """(yaw rad, translation (2,) m, correlation) from the BEV rotational search.
+
+        ``yaw_hint``: the re-ranking's best yaw for this pair (:meth:`rerank`), which has
+        already searched every yaw at a coarse cell: only the refinement at the BEV
+        resolution runs, around it and over the shifts a verified pose may have."""
         config = self.config
+        if yaw_hint is not None:
+            # one re-ranking step either side: its best yaw may be the neighbour of the peak
+            step = 2 * np.pi / config.rerank_yaw_steps
+            local = yaw_hint + step * np.linspace(-1.0, 1.0, 9)
+            reach = max(config.rerank_max_shift, config.max_offset) + config.rerank_cell
+            return self._refine(query, match, local, min(reach, config.max_translation))
         coarse = config.coarse_cell
         steps = config.yaw_steps
         angles = 2 * np.pi * np.arange(steps) / steps
-        size = self.bev.size
         max_shift = int(np.ceil(config.max_translation / coarse))
         scores, _ = _correlate(
             self._coarse_spectra(query, angles, max_shift),
@@ -511,12 +528,20 @@ class GeometricVerifier:
             self.workers,
         )
         # Refine the best few coarse peaks at the BEV resolution with finer angles.
-        fine = self.bev.resolution
         step = 2 * np.pi / steps
         top = np.argsort(-scores)[: config.refine_candidates]
         local = (angles[top, None] + step * np.linspace(-0.5, 0.5, 5)).ravel()
-        rotated = rotated_band_images(*self._cells(query, fine), local, size, fine)
-        fine_shift = int(np.ceil(config.max_translation / fine))
+        return self._refine(query, match, local, config.max_translation)
+
+    def _refine(
+        self, query: SubmapGeometry, match: SubmapGeometry, local: np.ndarray, reach_m: float
+    ) -> tuple[float, np.ndarray, float]:
+        """The best of the yaws ``local`` and the shifts up to ``reach_m`` at the BEV
+        resolution, with a sub-cell shift: (yaw rad, translation (2,) m, correlation)."""
+        config = self.config
+        fine = self.bev.resolution
+        rotated = rotated_band_images(*self._cells(query, fine), local, self.bev.size, fine)
+        fine_shift = int(np.ceil(reach_m / fine))
         f_scores, f_shifts = _correlate(
             rotated, self._image(match, fine), fine_shift, config.highpass_m / fine, self.workers
         )
@@ -533,31 +558,42 @@ class GeometricVerifier:
         return self._image(geometry, self.config.rerank_cell)
 
     def rerank_scores(self, query: SubmapGeometry, images: Sequence[np.ndarray]) -> np.ndarray:
+        """(K,) the correlations of :meth:`rerank`."""
+        return self.rerank(query, images)[0]
+
+    def rerank(
+        self, query: SubmapGeometry, images: Sequence[np.ndarray]
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(K,) best normalised correlation of ``query``'s band image, rotated through
         ``rerank_yaw_steps`` angles and shifted up to ``rerank_max_shift`` m, with each of
-        the candidates' :meth:`rerank_image` s: the verification's first stage at a coarse
-        cell, a revisit's offset and without refinement, cheap enough for the top K."""
+        the candidates' :meth:`rerank_image` s, and (K,) the yaw (rad) of each best: the
+        verification's first stage at a coarse cell, a revisit's offset and without
+        refinement, cheap enough for the top K; the yaw is :meth:`verify`'s ``yaw_hint``."""
         if not len(images):
-            return np.zeros(0)
+            return np.zeros(0), np.zeros(0)
         config = self.config
         cell = config.rerank_cell
         angles = 2 * np.pi * np.arange(config.rerank_yaw_steps) / config.rerank_yaw_steps
         rotated = rotated_band_images(*self._cells(query, cell), angles, self.bev.size, cell)
         max_shift = int(np.ceil(config.rerank_max_shift / cell))
-        return _best_correlations(
+        scores, angle_index, _ = _best_correlations(
             rotated, np.stack(images), max_shift, config.highpass_m / cell, self.workers
         )
+        return scores, angles[angle_index]
 
     # -- stage 2 and 3 ------------------------------------------------------------------
 
-    def verify(self, query: SubmapGeometry, match: SubmapGeometry) -> VerificationResult:
-        """Relative pose T_match_query of ``query`` in ``match``'s frame, with quality."""
+    def verify(
+        self, query: SubmapGeometry, match: SubmapGeometry, *, yaw_hint: float | None = None
+    ) -> VerificationResult:
+        """Relative pose T_match_query of ``query`` in ``match``'s frame, with quality.
+        ``yaw_hint``: the pair's re-ranking yaw (see :meth:`initial_guess`)."""
         config = self.config
         timings: dict[str, float] = {}
         start = time.perf_counter()
         if len(query.band) < config.min_points or len(match.band) < config.min_points:
             return _rejected('too_few_points', timings)
-        yaw, translation, correlation = self.initial_guess(query, match)
+        yaw, translation, correlation = self.initial_guess(query, match, yaw_hint)
         timings['bev_ms'] = (time.perf_counter() - start) * 1e3
         if correlation < config.min_correlation:
             # The band images do not line up under any rotation and shift: another place.
