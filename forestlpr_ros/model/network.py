@@ -360,7 +360,9 @@ class ForestLPR(nn.Module):
             side = config.image_size // config.patch_size
             self.ring_pooling = RingPooling(token_dim, side, side)
             # from zero: a model initialised from a GeM checkpoint starts as that model
-            self.ring_projection = nn.Linear(self.ring_pooling.output_dim, config.output_dim, bias=False)
+            self.ring_projection = nn.Linear(
+                self.ring_pooling.output_dim, config.output_dim, bias=False
+            )
             nn.init.zeros_(self.ring_projection.weight)
 
     @property
