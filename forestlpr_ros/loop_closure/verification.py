@@ -333,7 +333,8 @@ def _best_correlations(
     and the shift (K,2) int in cells (the convention of :func:`_correlate`). The query
     spectra are computed once for all targets, and only the (2 max_shift + 1)^2 shifts
     wanted are transformed back (two small matrix products, :func:`_shift_bases`, instead
-    of a whole inverse FFT per angle and target: 6x less time for the re-ranking's 36 angles x 25 targets at +-4 cells)."""
+    of a whole inverse FFT per angle and target: 6x less time for the re-ranking's 36
+    angles x 25 targets at +-4 cells)."""
     count, n, _ = rotated.shape
     length = _correlation_length(n, max_shift)
     spectrum_q, q_norms = _spectra(rotated, length, sigma_cells, workers=workers)
