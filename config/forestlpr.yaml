@@ -56,6 +56,7 @@ model:
   output_dim: 512
   pooling: gem
   gem_p: 3.0
+  whitening: false
 database:
   index: flat
   hnsw_m: 32

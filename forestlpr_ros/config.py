@@ -189,7 +189,9 @@ class ModelConfig:
     ``'polar'``: tokens on rings x sectors, positions by ring and circular sector offset, so
     the descriptor is invariant to yaw (forestlpr_ros.model.network.PolarStem).
     ``pooling='rings'`` (polar stem only) adds a per-ring summary of the patch tokens to the
-    paper's GeM aggregation (forestlpr_ros.model.network.RingPooling).
+    paper's GeM aggregation (forestlpr_ros.model.network.RingPooling). ``whitening``: the
+    descriptor passes through a linear whitening fitted on training descriptors in closed
+    form (forestlpr_ros.training.whitening).
     """
 
     WHERE: ClassVar[str] = 'model'
@@ -216,6 +218,9 @@ class ModelConfig:
         'gem', '', "aggregation: the paper's GeM, or GeM plus per-ring token summaries (polar)"
     )
     gem_p: float = setting(3.0, '[0.1, 100]', 'GeM pooling exponent')
+    whitening: bool = setting(
+        False, '', 'a learned whitening of the descriptor (fitted after training)'
+    )
 
     def __post_init__(self) -> None:
         self.levels = tuple(self.levels)

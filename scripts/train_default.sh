@@ -11,6 +11,7 @@
 #   scripts/train_default.sh levers     # the campaign's short lever runs -> results/levers.md
 #   scripts/train_default.sh worlds     # simulate the campaign's 32+ worlds in the background
 #   scripts/train_default.sh campaign   # the campaign recipe on every finished world (--resume)
+#   scripts/train_default.sh whiten     # fit the campaign checkpoint's descriptor whitening
 #
 # Sized for a 2-core CPU. Measured 2026-12-15 (the ablation run, same recipe, beside an
 # evaluation): simulating the train, validation and evaluation worlds 7 min (two processes),
@@ -189,6 +190,15 @@ campaign() {
     --no-progress
 }
 
+# The learned whitening of the campaign's best checkpoint, fitted in closed form on every
+# finished training world (matching pairs < 3 m apart): $CAMPAIGN_OUT/whitened.pt.
+whiten() {
+  # shellcheck disable=SC2046
+  $NICE $PY -m forestlpr_ros.training.whitening --checkpoint "$CAMPAIGN_OUT/best.pt" \
+    $(finished_worlds) --cache-dir "$CACHE" --out "$CAMPAIGN_OUT/whitened.pt" \
+    --time-window-s "$TIME_WINDOW_S" --threads "${CAMPAIGN_THREADS:-2}"
+}
+
 train() {
   # shellcheck disable=SC2046
   $FL train $(train_args) --cache-dir "$CACHE" --out "$RUNS/cpu" --preset cpu \
@@ -244,6 +254,7 @@ case "$STEP" in
   worlds) worlds ;;
   worlds-now) worlds_now ;;
   campaign) campaign ;;
+  whiten) whiten ;;
   all) data; train; evaluate; ablation ;;
-  *) echo "usage: $0 [all|data|train|evaluate|ablation|levers|worlds|campaign]" >&2; exit 2 ;;
+  *) echo "usage: $0 [all|data|train|evaluate|ablation|levers|worlds|campaign|whiten]" >&2; exit 2 ;;
 esac

@@ -10,6 +10,7 @@ from forestlpr_ros.bench.clouds import forest_like_cloud
 from forestlpr_ros.config import ForestLPRConfig, ModelConfig, with_overrides
 from forestlpr_ros.errors import BadConfig, BadDatabase, BadPointCloud
 from forestlpr_ros.loop_closure import LoopClosure, LoopClosureDetector
+from forestlpr_ros.loop_closure.verification import YAW_HINT_MIN_CORRELATION
 from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
 from forestlpr_ros.model.inference import DescriptorExtractor
 from forestlpr_ros.model.network import ForestLPR
@@ -212,11 +213,14 @@ def test_reranking_puts_the_place_that_lines_up_first(clouds, extractor):
     matches = [Match(0, 0.01, 0), Match(1, 0.02, SECOND)]
     chosen = detector._verification_candidates(matches[0], matches, query.geometry)
     assert [m.id for m, _ in chosen] == [1]
-    assert abs(np.angle(np.exp(1j * (chosen[0][1] - 0.25)))) < np.radians(10)  # its turn
-    scores = detector.verifier.rerank_scores(
+    scores, yaws = detector.verifier.rerank(
         query.geometry, [detector._rerank_image(0), detector._rerank_image(1)]
     )
     assert scores[1] > scores[0] + 0.1
+    assert abs(np.angle(np.exp(1j * (yaws[1] - 0.25)))) < np.radians(10)  # the revisit's turn
+    # the verification refines that yaw only where the peak stands above the noise
+    expected_hint = yaws[1] if scores[1] >= YAW_HINT_MIN_CORRELATION else None
+    assert chosen[0][1] == expected_hint
     # without re-ranking the descriptor's order stands; a floor drops what does not line up
     plain = LoopClosureDetector(
         make_config(**{'verification.candidates': 1, 'verification.rerank_top_k': 0}),

@@ -385,3 +385,20 @@ def test_polar_stem_trains_every_parameter_and_survives_bf16_autocast():
     with torch.no_grad(), torch.autocast('cpu', dtype=torch.bfloat16):
         out = model.eval()(bev_batch(2, 5, 48))
     assert torch.isfinite(out).all()
+
+
+def test_whitening_is_the_identity_until_fitted_and_then_whitens_the_descriptor():
+    from forestlpr_ros.training.trainer import transfer_weights
+
+    plain = build_model(tiny('single', stem='polar'), 5, seed=0).eval()
+    whitened = build_model(tiny('single', stem='polar', whitening=True), 5, seed=1).eval()
+    transfer_weights(plain, whitened)
+    slices = bev_batch(3, 5, 32)
+    with torch.no_grad():
+        torch.testing.assert_close(whitened(slices), plain(slices), rtol=0, atol=1e-6)
+        mean, matrix = torch.randn(16) * 0.1, torch.randn(16, 16)
+        whitened.whitening_mean.copy_(mean)
+        whitened.whitening_matrix.copy_(matrix)
+        expected = torch.nn.functional.normalize((plain(slices) - mean) @ matrix.T, dim=-1)
+        torch.testing.assert_close(whitened(slices), expected, rtol=0, atol=1e-5)
+    assert 'whitening_matrix' in whitened.state_dict()  # saved with the weights

@@ -842,3 +842,39 @@ def test_a_run_is_lengthened_by_resuming_with_more_steps(tmp_path, sequences) ->
     wrong = dataclasses.replace(two, stage1_steps=8)
     with pytest.raises(BadCheckpoint, match='stage 1'):
         _trainer(tmp_path, sequences, wrong, 'long').run(resume=True)
+
+
+def test_learned_whitening_turns_apart_what_views_of_one_place_share():
+    """Places differ along a few directions, views of a place along others and by more: the
+    raw nearest neighbour is often another place, the whitened one the same place; the
+    within-place covariance becomes the identity (no shrinkage)."""
+    from forestlpr_ros.training.whitening import fit_whitening, matching_pairs
+
+    rng = np.random.default_rng(0)
+    places, views, dim = 60, 4, 16
+    centres = np.zeros((places, dim))
+    centres[:, :4] = rng.normal(0.0, 1.0, (places, 4))
+    noise = np.zeros((places, views, dim))
+    noise[..., 4:] = rng.normal(0.0, 3.0, (places, views, dim - 4))
+    noise[..., :4] = rng.normal(0.0, 0.05, (places, views, 4))
+    x = (centres[:, None] + noise).reshape(-1, dim)
+    place = np.repeat(np.arange(places), views)
+    first, second = matching_pairs(
+        np.column_stack([place * 10.0, np.zeros(len(place))]),
+        np.arange(len(place)) * 100.0,
+        np.zeros(len(place), int),
+        positive_m=3.0,
+        time_window_s=30.0,
+    )
+    assert np.all(place[first] == place[second]) and len(first) == places * 6
+    mean, matrix = fit_whitening(x, x[first] - x[second], shrinkage=0.0)
+
+    def accuracy(descriptors):
+        unit = descriptors / np.linalg.norm(descriptors, axis=1, keepdims=True)
+        similarity = unit @ unit.T
+        np.fill_diagonal(similarity, -np.inf)
+        return np.mean(place[similarity.argmax(axis=1)] == place)
+
+    within = (x[first] - x[second]) @ matrix.T
+    np.testing.assert_allclose(within.T @ within / len(within), np.eye(dim), atol=1e-6)
+    assert accuracy(x - x.mean(0)) < 0.5 < 0.9 < accuracy((x - mean) @ matrix.T)

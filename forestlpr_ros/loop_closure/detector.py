@@ -45,6 +45,7 @@ from forestlpr_ros.errors import BadConfig, BadDatabase, BadPointCloud
 from forestlpr_ros.loop_closure.policy import CandidatePolicy, PolicyDecision
 from forestlpr_ros.loop_closure.types import LoopClosure
 from forestlpr_ros.loop_closure.verification import (
+    YAW_HINT_MIN_CORRELATION,
     GeometricVerifier,
     SubmapGeometry,
     VerificationResult,
@@ -326,8 +327,8 @@ class LoopClosureDetector:
         first ``verification.rerank_top_k`` of them re-ranked by band-image correlation
         with ``geometry`` (the query's; None: no re-ranking), those below
         ``rerank_min_correlation`` left out; at most ``verification.candidates`` in all,
-        each with the re-ranking's yaw for the verification to refine (None: not re-ranked,
-        the verification searches every yaw)."""
+        each with the re-ranking's yaw for the verification to refine (None: not re-ranked
+        or too weak a peak to lead, the verification searches every yaw)."""
         config = self.config.verification
         threshold = self.config.policy.distance_threshold
         ordered = [best, *[m for m in matches if m.id != best.id and m.distance < threshold]]
@@ -342,7 +343,10 @@ class LoopClosureDetector:
             )
             order = np.argsort(-scores, kind='stable')
             order = order[scores[order] >= config.rerank_min_correlation]
-            return [(pool[i], float(yaws[i])) for i in order[: config.candidates]]
+            return [
+                (pool[i], float(yaws[i]) if scores[i] >= YAW_HINT_MIN_CORRELATION else None)
+                for i in order[: config.candidates]
+            ]
         return [(match, None) for match in ordered[: config.candidates]]
 
     def _rerank_image(self, entry_id: int) -> np.ndarray | None:

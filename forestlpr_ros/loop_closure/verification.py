@@ -69,6 +69,11 @@ FITNESS_SAMPLE = 5000
 #: How far off the solution :meth:`GeometricVerifier.fitness_contrast` looks.
 CONTRAST_YAW_DEG = 10.0
 CONTRAST_SHIFT_M = 1.0
+#: The re-ranking's yaw leads the verification (:meth:`GeometricVerifier.initial_guess`) only
+#: above this correlation: below it the peak is hardly above the noise (karawatha's
+#: wrong-place pairs correlate at 0.08-0.12, and half of their re-ranking peaks sat at
+#: another yaw than the whole search's), so the whole search runs as without a hint.
+YAW_HINT_MIN_CORRELATION = 0.2
 
 
 @dataclass
@@ -509,7 +514,8 @@ class GeometricVerifier:
 
         ``yaw_hint``: the re-ranking's best yaw for this pair (:meth:`rerank`), which has
         already searched every yaw at a coarse cell: only the refinement at the BEV
-        resolution runs, around it and over the shifts a verified pose may have."""
+        resolution runs, around it and over the shifts a verified pose may have (the
+        detector gives it only above ``YAW_HINT_MIN_CORRELATION``)."""
         config = self.config
         if yaw_hint is not None:
             # one re-ranking step either side: its best yaw may be the neighbour of the peak

@@ -46,6 +46,9 @@ shift of the tokens, which changes no token's ring, no pair's offset and no pool
 the descriptor is unchanged. Rotations in between move content within a sector only.
 ``pooling='rings'`` (polar only) adds :class:`RingPooling`'s per-ring summaries through a
 second projection that starts at zero: ``G = L2Norm(L2Norm(G*) W_g + L2Norm(R) W_r)``.
+``whitening``: ``G' = L2Norm(P (G - m))`` with the mean ``m`` and matrix ``P`` fitted after
+training on matching pairs of the training worlds (forestlpr_ros.training.whitening): the
+directions in which views of one place differ are shrunk, the rest spread.
 
 Variants (``config.variant``, paper Table 4 ablation):
 
@@ -364,6 +367,10 @@ class ForestLPR(nn.Module):
                 self.ring_pooling.output_dim, config.output_dim, bias=False
             )
             nn.init.zeros_(self.ring_projection.weight)
+        if config.whitening:
+            # fitted after training (forestlpr_ros.training.whitening); identity until then
+            self.register_buffer('whitening_mean', torch.zeros(config.output_dim))
+            self.register_buffer('whitening_matrix', torch.eye(config.output_dim))
 
     @property
     def output_dim(self) -> int:
@@ -438,7 +445,13 @@ class ForestLPR(nn.Module):
         if self.ring_pooling is not None:
             rings = F.normalize(self.ring_pooling(tokens[:, 2:]), dim=-1)
             descriptor = descriptor + self.ring_projection(rings)
-        return F.normalize(descriptor, dim=-1)
+        descriptor = F.normalize(descriptor, dim=-1)
+        if self.config.whitening:
+            whitened = (descriptor - self.whitening_mean.to(descriptor.dtype)) @ (
+                self.whitening_matrix.to(descriptor.dtype).T
+            )
+            descriptor = F.normalize(whitened, dim=-1)
+        return descriptor
 
     def forward(self, slices: torch.Tensor) -> torch.Tensor:
         self._check_input(slices)

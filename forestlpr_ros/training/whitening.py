@@ -1,0 +1,184 @@
+"""Fit a checkpoint's descriptor whitening on training worlds (learned whitening).
+
+A descriptor trained on a few thousand submaps is nearly collapsed: views of one place and
+of different places differ along few directions, and a cosine distance weighs every
+direction alike. The learned whitening of Radenovic et al. (ECCV 2016, "CNN image retrieval
+learns from BoW") fixes that in closed form from matching pairs, no gradient steps:
+
+1. ``C_S``: the covariance of the differences of matching descriptors (submaps of one
+   training world less than ``--positive-m`` apart, in different sequences or more than
+   ``--time-window-s`` apart), shrunk towards its mean variance by ``--shrinkage``;
+2. ``W = C_S^(-1/2)``: what varies between views of one place is scaled down;
+3. the eigenvectors ``U`` of the covariance of all whitened training descriptors, largest
+   first: ``P = U^T W``, and the descriptor becomes ``L2Norm(P (G - m))``, ``m`` the mean
+   training descriptor. The dimension stays D.
+
+The result is the same network with ``model.whitening`` on and ``P``, ``m`` in its buffers:
+a new checkpoint (new descriptor identity), weights otherwise unchanged. Only training
+worlds are read; held-out worlds stay held out.
+
+    python -m forestlpr_ros.training.whitening --checkpoint results/train/x/best.pt \\
+        --dataset results/sim_data/train/venman_s104 ... --cache-dir results/sim_data/.bev_cache \\
+        --out results/train/x/whitened.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from forestlpr_ros.errors import BadDataset, ForestLPRError
+
+
+def matching_pairs(
+    positions: np.ndarray,
+    stamps_s: np.ndarray,
+    sequence_ids: np.ndarray,
+    *,
+    positive_m: float,
+    time_window_s: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(i, j) with i < j of the submaps of one world (x-y positions (N,2)) closer than
+    ``positive_m``, in different sequences or more than ``time_window_s`` apart."""
+    gaps = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
+    apart = (sequence_ids[:, None] != sequence_ids[None]) | (
+        np.abs(stamps_s[:, None] - stamps_s[None]) > time_window_s
+    )
+    return np.nonzero(np.triu((gaps < positive_m) & apart, 1))
+
+
+def fit_whitening(
+    descriptors: np.ndarray, differences: np.ndarray, shrinkage: float = 0.1
+) -> tuple[np.ndarray, np.ndarray]:
+    """(mean (D,), matrix (D,D)) of the learned whitening (module docstring) from training
+    descriptors (N,D) and the differences of matching pairs (M,D), float64."""
+    if len(differences) < 2:
+        raise BadDataset('the whitening needs matching pairs: none found in the training worlds')
+    if not 0.0 <= shrinkage <= 1.0:
+        raise BadDataset(f'shrinkage must be in [0, 1], got {shrinkage!r}')
+    x = np.asarray(descriptors, np.float64)
+    d = np.asarray(differences, np.float64)
+    mean = x.mean(axis=0)
+    within = d.T @ d / len(d)
+    within = (1.0 - shrinkage) * within + shrinkage * np.trace(within) / len(within) * np.eye(
+        len(within)
+    )
+    values, vectors = np.linalg.eigh(within)
+    values = np.maximum(values, values.max() * 1e-6)
+    whiten = vectors @ np.diag(values**-0.5) @ vectors.T
+    spread = (x - mean) @ whiten.T
+    _, axes = np.linalg.eigh(spread.T @ spread / len(spread))
+    return mean, axes[:, ::-1].T @ whiten
+
+
+def whitened_checkpoint(
+    checkpoint: str | Path,
+    datasets: list[str],
+    cache_dir: str,
+    out: str | Path,
+    *,
+    positive_m: float = 3.0,
+    time_window_s: float = 30.0,
+    shrinkage: float = 0.1,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Fit the whitening of ``checkpoint`` on ``datasets`` and save the result to ``out``
+    (atomically); returns what was fitted on (also written into the checkpoint metadata)."""
+    import torch
+
+    from forestlpr_ros.config import ForestLPRConfig
+    from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
+    from forestlpr_ros.model.network import build_model
+    from forestlpr_ros.training.data import load_cached_dataset
+    from forestlpr_ros.training.heldout import checkpoint_channels
+    from forestlpr_ros.training.trainer import _describe_array, transfer_weights
+
+    loaded = load_checkpoint(checkpoint)
+    config = loaded.config
+    base = config
+    if config.bev.num_slices == 1:  # the cache holds the full slices and their band
+        base = dataclasses.replace(config, bev=ForestLPRConfig().bev)
+    channels = checkpoint_channels(config, base)
+    unwhitened = dataclasses.replace(config.model, whitening=False)
+    model = build_model(unwhitened, config.bev.num_slices, seed=0)
+    transfer_weights(loaded.model, model)
+    sequences = load_cached_dataset(datasets, base, cache_dir, voxel_size=2.0, progress=progress)
+    if not sequences:
+        raise BadDataset(f'no sequences under {datasets!r}')
+    described = [_describe_array(model, s.slices, channels) for s in sequences]
+    differences, pairs_per_world = [], {}
+    for env in sorted({s.env for s in sequences}):
+        members = [i for i, s in enumerate(sequences) if s.env == env]
+        positions = np.concatenate([sequences[i].poses[:, :2, 3] for i in members])
+        stamps = np.concatenate([sequences[i].stamps_ns * 1e-9 for i in members])
+        ids = np.concatenate([np.full(len(sequences[i]), k) for k, i in enumerate(members)])
+        stacked = np.concatenate([described[i] for i in members])
+        first, second = matching_pairs(
+            positions, stamps, ids, positive_m=positive_m, time_window_s=time_window_s
+        )
+        differences.append(stacked[first] - stacked[second])
+        pairs_per_world[env] = int(len(first))
+    mean, matrix = fit_whitening(np.concatenate(described), np.concatenate(differences), shrinkage)
+    whitened_config = dataclasses.replace(config.model, whitening=True)
+    result = build_model(whitened_config, config.bev.num_slices, seed=0)
+    transfer_weights(model, result)
+    with torch.no_grad():
+        result.whitening_mean.copy_(torch.from_numpy(mean).float())
+        result.whitening_matrix.copy_(torch.from_numpy(matrix).float())
+    fitted = {
+        'source': str(checkpoint),
+        'source_digest': loaded.weights_digest,
+        'submaps': int(sum(len(d) for d in described)),
+        'pairs': int(sum(pairs_per_world.values())),
+        'worlds': len(pairs_per_world),
+        'positive_m': positive_m,
+        'time_window_s': time_window_s,
+        'shrinkage': shrinkage,
+    }
+    metadata = dict(loaded.metadata)
+    metadata['whitening'] = fitted
+    save_checkpoint(out, result, dataclasses.replace(config, model=whitened_config), metadata)
+    return fitted
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    parser.add_argument('--checkpoint', required=True, metavar='FILE')
+    parser.add_argument('--dataset', action='append', required=True, metavar='DIR')
+    parser.add_argument('--cache-dir', required=True, metavar='DIR')
+    parser.add_argument('--out', required=True, metavar='FILE')
+    parser.add_argument('--positive-m', type=float, default=3.0)
+    parser.add_argument('--time-window-s', type=float, default=30.0)
+    parser.add_argument('--shrinkage', type=float, default=0.1)
+    parser.add_argument('--threads', type=int, default=0)
+    args = parser.parse_args(argv)
+    if args.threads > 0:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    try:
+        fitted = whitened_checkpoint(
+            args.checkpoint,
+            args.dataset,
+            args.cache_dir,
+            args.out,
+            positive_m=args.positive_m,
+            time_window_s=args.time_window_s,
+            shrinkage=args.shrinkage,
+            progress=sys.stderr.isatty(),
+        )
+    except ForestLPRError as err:
+        print(f'error: {err}', file=sys.stderr)
+        return 2
+    print(json.dumps(fitted, indent=1))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
