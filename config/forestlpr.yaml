@@ -54,9 +54,9 @@ model:
   - 7
   - 12
   output_dim: 512
-  pooling: gem
+  pooling: rings
   gem_p: 3.0
-  whitening: false
+  whitening: true
 database:
   index: flat
   hnsw_m: 32
