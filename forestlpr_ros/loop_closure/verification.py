@@ -560,13 +560,9 @@ class GeometricVerifier:
     # -- re-ranking ----------------------------------------------------------------------
 
     def rerank_image(self, geometry: SubmapGeometry) -> np.ndarray:
-        """(n,n) unrotated band image at ``rerank_cell`` metres: what :meth:`rerank_scores`
+        """(n,n) unrotated band image at ``rerank_cell`` metres: what :meth:`rerank`
         compares a query with (small; callers may keep it beside the stored geometry)."""
         return self._image(geometry, self.config.rerank_cell)
-
-    def rerank_scores(self, query: SubmapGeometry, images: Sequence[np.ndarray]) -> np.ndarray:
-        """(K,) the correlations of :meth:`rerank`."""
-        return self.rerank(query, images)[0]
 
     def rerank(
         self, query: SubmapGeometry, images: Sequence[np.ndarray]

@@ -16,6 +16,7 @@ the images to 1/255.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -38,6 +39,15 @@ def checkpoint_channels(checkpoint_config: ForestLPRConfig, base: ForestLPRConfi
     )
 
 
+def cache_config(config: ForestLPRConfig) -> ForestLPRConfig:
+    """The configuration the BEV cache is made with for a checkpoint of ``config``: the cache
+    holds the full slices and their band, so a single-variant checkpoint's BEV (the band of
+    the multi-slice configuration) reads the default slices' cache."""
+    if config.bev.num_slices == 1:
+        return dataclasses.replace(config, bev=ForestLPRConfig().bev)
+    return config
+
+
 def score_checkpoints(
     checkpoints: list[str],
     dataset: str,
@@ -49,8 +59,6 @@ def score_checkpoints(
     progress: bool = False,
 ) -> dict[str, Any]:
     """``{checkpoint path: validation_metrics(...)}`` on the sequences under ``dataset``."""
-    import dataclasses
-
     import torch
 
     from forestlpr_ros.model.checkpoint import load_checkpoint
@@ -58,13 +66,7 @@ def score_checkpoints(
     from forestlpr_ros.training.trainer import validation_metrics
 
     loaded = [load_checkpoint(path) for path in checkpoints]
-    first = loaded[0].config
-    # the cache holds the full slices and the band: a single-variant checkpoint's BEV is
-    # the band of the multi-slice configuration
-    base = first
-    if first.bev.num_slices == 1:
-        default = ForestLPRConfig().bev
-        base = dataclasses.replace(first, bev=default)
+    base = cache_config(loaded[0].config)
     sequences = load_cached_dataset(
         dataset, base, cache_dir, voxel_size=2.0, workers=workers, progress=progress
     )

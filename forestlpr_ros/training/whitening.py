@@ -92,18 +92,15 @@ def whitened_checkpoint(
     (atomically); returns what was fitted on (also written into the checkpoint metadata)."""
     import torch
 
-    from forestlpr_ros.config import ForestLPRConfig
     from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
     from forestlpr_ros.model.network import build_model
     from forestlpr_ros.training.data import load_cached_dataset
-    from forestlpr_ros.training.heldout import checkpoint_channels
+    from forestlpr_ros.training.heldout import cache_config, checkpoint_channels
     from forestlpr_ros.training.trainer import _describe_array, transfer_weights
 
     loaded = load_checkpoint(checkpoint)
     config = loaded.config
-    base = config
-    if config.bev.num_slices == 1:  # the cache holds the full slices and their band
-        base = dataclasses.replace(config, bev=ForestLPRConfig().bev)
+    base = cache_config(config)
     channels = checkpoint_channels(config, base)
     unwhitened = dataclasses.replace(config.model, whitening=False)
     model = build_model(unwhitened, config.bev.num_slices, seed=0)
