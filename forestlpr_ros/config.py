@@ -445,9 +445,7 @@ class VerificationConfig:
     registration: Literal['yaw', 'full'] = live_setting(
         'yaw', '', 'ICP rotation: about z only (level submaps) or roll, pitch and yaw'
     )
-    workers: int = live_setting(
-        0, '[0, 1024]', 'threads of its KD-tree queries and FFTs (0: every core)'
-    )
+    workers: int = live_setting(0, '[0, 1024]', 'threads of its FFTs (0: every core)')
 
     def __post_init__(self) -> None:
         check_section(self)

@@ -242,7 +242,7 @@ def test_voxel_downsample_and_band_cells_average_their_points():
 
 
 def _voxel_means_by_sorting(points, voxel):
-    """voxel_downsample's formulation with np.unique (the reference for the dense grid)."""
+    """voxel_downsample's formulation with np.unique (the reference for the compiled one)."""
     points = np.asarray(points, dtype=np.float64)
     keys = np.floor(points[:, :3] / voxel).astype(np.int64)
     keys -= keys.min(axis=0)
@@ -255,7 +255,7 @@ def _voxel_means_by_sorting(points, voxel):
     return (sums / counts[:, None]).astype(np.float32)
 
 
-@pytest.mark.parametrize('extent', [60.0, 5000.0], ids=['submap-dense-grid', 'wide-sorted'])
+@pytest.mark.parametrize('extent', [60.0, 5000.0], ids=['submap', 'wide'])
 def test_voxel_downsample_equals_the_sorted_formulation(extent):
     from forestlpr_ros.bench.clouds import forest_scene
 

@@ -55,6 +55,7 @@ import scipy.fft
 from scipy.spatial import cKDTree
 
 from forestlpr_ros.config import BevConfig, VerificationConfig
+from forestlpr_ros.loop_closure.voxels import NeighbourGrid, voxel_downsample
 
 logger = logging.getLogger(__name__)
 
@@ -121,48 +122,6 @@ class VerificationResult:
     correlation: float
     timings_ms: dict[str, float]
     contrast: float = float('nan')
-
-
-def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
-    """The mean of the points in each ``voxel``-sized cube: (N,C) float -> (M,C) float32.
-
-    Columns beyond the first three are averaged too (so h follows its points).
-    """
-    points = np.asarray(points, dtype=np.float64)
-    if len(points) == 0 or voxel <= 0:
-        return points.astype(np.float32)
-    # Column by column: contiguous arithmetic, no axis-0 reductions of an (N, 3) array.
-    keys = []
-    for axis in range(3):
-        key = np.floor(points[:, axis] / voxel).astype(np.int64)
-        key -= key.min()
-        keys.append(key)
-    span = [int(key.max()) + 1 for key in keys]
-    cells = span[0] * span[1] * span[2]
-    flat = keys[0]
-    flat *= span[1]
-    flat += keys[1]
-    flat *= span[2]
-    flat += keys[2]
-    if cells < 2**31:
-        flat = flat.astype(np.int32)  # a submap's box: half the bytes to sort or count
-    # A submap's box is small (60 m x 60 m x ~30 m at 0.3 m: ~1-3M cells): counting the
-    # points per cell on a dense grid gives the occupied cells in ascending key order, as
-    # np.unique does, without sorting the points. A box of more cells (a wide cloud or a
-    # fine voxel) is sorted instead; the dense grid costs 12 bytes a cell.
-    if cells <= 4_000_000:
-        occupancy = np.bincount(flat, minlength=cells)
-        occupied = np.flatnonzero(occupancy != 0)
-        counts = occupancy[occupied]
-        rank = np.empty(cells, dtype=np.int32)
-        rank[occupied] = np.arange(len(occupied), dtype=np.int32)
-        inverse = rank.take(flat).astype(np.intp)
-    else:
-        _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
-    sums = np.zeros((len(counts), points.shape[1]))
-    for column in range(points.shape[1]):
-        sums[:, column] = np.bincount(inverse, weights=points[:, column], minlength=len(counts))
-    return (sums / counts[:, None]).astype(np.float32)
 
 
 def band_cells(band_xyh: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -402,7 +361,7 @@ class GeometricVerifier:
 
     @property
     def workers(self) -> int:
-        """Threads of the KD-tree queries and FFTs (``verification.workers``; 0 -> -1, every
+        """Threads of the FFTs (``verification.workers``; 0 -> -1, every
         core, as scipy counts them)."""
         return self.config.workers or -1
 
@@ -483,11 +442,14 @@ class GeometricVerifier:
             geometry._cache['fitness_sample'] = band
         return geometry._cache['fitness_sample']
 
-    def _tree(self, geometry: SubmapGeometry) -> cKDTree:
-        """A KD-tree over the geometry's points (cached): a query's is built once and
-        serves the registration and the quality check of all its candidates."""
+    def _tree(self, geometry: SubmapGeometry) -> NeighbourGrid:
+        """The nearest-neighbour index of the geometry's points (cached): a query's is
+        built once and serves the registration and the quality check of all its
+        candidates. Its cells are half of ``icp_max_distance`` (of 0.25, 0.5 and 1 m, 0.5 m
+        measured best for the default 1 m: the ICP, quality and fitness-probe searches)."""
         if 'tree' not in geometry._cache:
-            geometry._cache['tree'] = cKDTree(geometry.points[:, :3].astype(np.float64))
+            cell = self.config.icp_max_distance / 2
+            geometry._cache['tree'] = NeighbourGrid(geometry.points[:, :3], cell)
         return geometry._cache['tree']
 
     def _coarse_spectra(
@@ -710,9 +672,7 @@ class GeometricVerifier:
         for transform in transforms:
             query_T_match = np.linalg.inv(transform)
             moved.append(band @ query_T_match[:3, :3].T + query_T_match[:3, 3])
-        gaps = self._tree(query).query(
-            np.concatenate(moved), k=1, distance_upper_bound=bound, workers=self.workers
-        )[0]
+        gaps = self._tree(query).query(np.concatenate(moved), k=1, distance_upper_bound=bound)[0]
         return gaps.reshape(len(transforms), len(band))
 
     def _band_fitness(
@@ -788,16 +748,12 @@ class GeometricVerifier:
         fitness, rmse = self._band_fitness(query, match, transform)
         source = self._icp_source(match)
         moved = source @ query_T_match[:3, :3].T + query_T_match[:3, 3]
-        gap, nearest = tree.query(
-            moved, k=1, distance_upper_bound=config.icp_max_distance / 2, workers=self.workers
-        )
+        gap, nearest = tree.query(moved, k=1, distance_upper_bound=config.icp_max_distance / 2)
         inliers = np.isfinite(gap)
         if inliers.sum() < 6:
             return fitness, rmse, np.eye(6) * 1e6
         query_xyz = query.points[:, :3].astype(np.float64)
-        normals = _surface_normals(
-            query_xyz, tree, nearest[inliers], config.normal_radius, workers=self.workers
-        )
+        normals = _surface_normals(query_xyz, tree, nearest[inliers], config.normal_radius)
         rotation, shift = transform[:3, :3], transform[:3, 3]
         p = query_xyz[nearest[inliers]] @ rotation.T + shift
         q = source[inliers]
@@ -833,19 +789,16 @@ def _rigid_fit(source: np.ndarray, target: np.ndarray, *, yaw_only: bool = False
 
 def _surface_normals(
     points: np.ndarray,
-    tree: cKDTree,
+    tree: NeighbourGrid,
     indices: np.ndarray,
     radius: float,
     neighbours: int = 12,
-    workers: int = 1,
 ) -> np.ndarray:
     """(M,3) unit normals at ``points[indices]``: the least-variance direction of each
     one's ``neighbours`` nearest points within ``radius`` (fewer when fewer are that near)."""
     unique, inverse = np.unique(indices, return_inverse=True)
     k = min(neighbours, len(points))
-    distance, nearest = tree.query(
-        points[unique], k=k, distance_upper_bound=radius, workers=workers
-    )
+    distance, nearest = tree.query(points[unique], k=k, distance_upper_bound=radius)
     valid = np.isfinite(distance.reshape(len(unique), k))
     nearest = np.where(valid, nearest.reshape(len(unique), k), unique[:, None])
     neighbourhood = points[nearest]  # (U, k, 3); missing neighbours repeat the point itself
