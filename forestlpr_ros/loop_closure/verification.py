@@ -55,6 +55,7 @@ import scipy.fft
 from scipy.spatial import cKDTree
 
 from forestlpr_ros.config import BevConfig, VerificationConfig
+from forestlpr_ros.loop_closure import voxels
 from forestlpr_ros.loop_closure.voxels import NeighbourGrid, voxel_downsample
 
 logger = logging.getLogger(__name__)
@@ -358,6 +359,7 @@ class GeometricVerifier:
     def __init__(self, config: VerificationConfig | None = None, bev: BevConfig | None = None):
         self.config = config if config is not None else VerificationConfig()
         self.bev = bev if bev is not None else BevConfig()
+        voxels.warm_up()
 
     @property
     def workers(self) -> int:

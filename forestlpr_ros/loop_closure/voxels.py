@@ -276,3 +276,11 @@ class NeighbourGrid:
         if k == 1:
             return distance[:, 0], index[:, 0]
         return distance, index
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) every kernel now, on tiny inputs: a node does
+    this while starting, so its first submap does not pay seconds of compilation."""
+    grid = NeighbourGrid(np.zeros((2, 3)), 0.5)
+    grid.query(np.zeros((1, 3)), k=1, distance_upper_bound=1.0)
+    voxel_downsample(np.zeros((2, 4)), 0.3)
