@@ -177,7 +177,9 @@ CAMPAIGN_HP=(--loss multi_similarity --batch-size 20 --stage2-batch-size 8 --vie
   --num-workers 1 --threads "${CAMPAIGN_THREADS:-2}" --seed 0)
 
 # CAMPAIGN_INIT=FILE starts a new run folder from a checkpoint (e.g. the shipped weights:
-# a run of an earlier session whose state is gone continues from what was shipped).
+# a run of an earlier session whose state is gone continues from what was shipped) or from
+# another run's train_state.pt (its model at the step it was saved: session 5 continued
+# campaign_rings at step 275 on 13 worlds as campaign_rings13).
 CAMPAIGN_INIT=${CAMPAIGN_INIT:-}
 
 campaign() {

@@ -528,6 +528,36 @@ def test_ablation_starts_from_another_runs_stage1(tmp_path, sequences) -> None:
         assert torch.equal(value, source[key]), key  # learning rate 0: nothing moved
 
 
+def test_a_run_continues_from_another_runs_training_state(tmp_path, sequences) -> None:
+    """--init-from a train_state.pt: the new run starts at that state's model (its step)."""
+    from forestlpr_ros.errors import BadCheckpoint
+    from forestlpr_ros.model.checkpoint import load_checkpoint
+    from forestlpr_ros.training.trainer import Trainer
+
+    _trainer(tmp_path, sequences, tiny_training(stage1_steps=2, stage2_steps=0), 'first').run()
+    state = tmp_path / 'first' / 'train_state.pt'
+    saved = torch.load(state, map_location='cpu', weights_only=True)
+    training = tiny_training(stage1_steps=1, stage2_steps=0, lr_stage1=0.0)
+    trainer = Trainer(
+        tiny_config(),
+        training,
+        TrainingSet(sequences[:1] + sequences[2:], training),
+        sequences[1:2],
+        tmp_path / 'second',
+        init_from=state,
+        progress=False,
+    )
+    trainer.run()
+    result = load_checkpoint(tmp_path / 'second' / 'last.pt').model.state_dict()
+    for key, value in result.items():
+        assert torch.equal(value, saved['model'][key]), key  # learning rate 0: nothing moved
+    saved['format'] = 999
+    torch.save(saved, tmp_path / 'other_version.pt')
+    trainer.init_from = tmp_path / 'other_version.pt'
+    with pytest.raises(BadCheckpoint, match='not a training state of this version'):
+        trainer._init_from_file(trainer.build_model(1), 1)
+
+
 def test_cache_key_tells_worlds_with_equal_names_and_stamps_apart(tmp_path) -> None:
     from types import SimpleNamespace
 

@@ -111,13 +111,16 @@ def _state_dict_bytes(payload: dict[str, Any]) -> bytes:
     return buffer.getvalue()
 
 
-def transfer_weights(source: torch.nn.Module, target: torch.nn.Module) -> list[str]:
-    """Copy every parameter of ``source`` whose name exists in ``target``.
+def transfer_weights(
+    source: torch.nn.Module | dict[str, torch.Tensor], target: torch.nn.Module
+) -> list[str]:
+    """Copy every parameter of ``source`` (a model or its state dict) whose name exists in
+    ``target``.
 
     The input layer of the ``concat`` variant reads S channels instead of one; its stage-1
     kernel is spread evenly over the S channels. Returns the target keys left as they were.
     """
-    source_state = source.state_dict()
+    source_state = source if isinstance(source, dict) else source.state_dict()
     target_state = target.state_dict()
     left = []
     for key, value in target_state.items():
@@ -232,7 +235,9 @@ class Trainer:
 
     def _init_from_file(self, model: torch.nn.Module, stage: int) -> None:
         """``--init-from``: a ForestLPR checkpoint (e.g. another run's ``stage1.pt``: every
-        tensor whose name and shape fit is copied) or a timm DeiT file (backbone only)."""
+        tensor whose name and shape fit is copied), another run's ``train_state.pt`` (its
+        model at the step it was saved: a run continued on other worlds) or a timm DeiT file
+        (backbone only)."""
         from forestlpr_ros.model import checkpoint as checkpoint_module
 
         try:
@@ -244,6 +249,21 @@ class Trainer:
             left = transfer_weights(source, model)
             logger.info(
                 'stage %d initialised from %s; new parameters: %s', stage, self.init_from, left
+            )
+            return
+        if isinstance(payload, dict) and isinstance(payload.get('model'), dict):
+            if payload.get('format') != STATE_FORMAT:
+                raise BadCheckpoint(
+                    f'--init-from {str(self.init_from)!r}: not a training state of this '
+                    f'version (format {payload.get("format")!r}, expected {STATE_FORMAT!r})'
+                )
+            left = transfer_weights(payload['model'], model)
+            logger.info(
+                'stage %d initialised from the training state %s (step %s); new parameters: %s',
+                stage,
+                self.init_from,
+                payload.get('step'),
+                left,
             )
             return
         from forestlpr_ros.model.timm_init import init_from_timm
