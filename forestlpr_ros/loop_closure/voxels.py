@@ -13,7 +13,8 @@ away, a tenth are tens of centimetres away where the two submaps were sampled di
 ``distance_upper_bound``: distance ``inf`` and index ``len(points)`` where nothing lies
 strictly within the bound, the k nearest in ascending order of distance (ties: lower index).
 :func:`voxel_downsample` returns what its numpy formulation did, to the bit (same sums in
-the same order), in a fifth of the time.
+the same order), in about three quarters of the time (26 against 34 ms for a 150k-point
+band at 0.3 m here).
 """
 
 from __future__ import annotations
