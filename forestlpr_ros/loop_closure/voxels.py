@@ -52,8 +52,8 @@ def _voxel_keys(points, voxel):
 def _voxel_means(points, keys, span):
     """Per occupied voxel, in ascending flat-key order, the mean of its points' columns.
 
-    The voxels are found with an open-addressing hash table of 2-4x the points (megabytes,
-    where a dense table of the submap's box would be tens of megabytes of page faults).
+    The voxels are found with an open-addressing hash table of 2-4x the points: megabytes,
+    where a dense table over the submap's box takes tens (measured no faster).
     """
     n, columns = points.shape
     bits = 1
@@ -240,10 +240,9 @@ class NeighbourGrid:
             raise ValueError('NeighbourGrid: points must be finite')
         if not cell > 0:
             raise ValueError(f'NeighbourGrid: cell must be > 0, got {cell}')
-        self.points = points
-        self.n = len(points)
-        low = points.min(axis=0) if self.n else np.zeros(3)
-        extent = (points.max(axis=0) - low) if self.n else np.zeros(3)
+        # Only the cell-ordered copy is kept (a cached query geometry holds one grid).
+        low = points.min(axis=0) if len(points) else np.zeros(3)
+        extent = (points.max(axis=0) - low) if len(points) else np.zeros(3)
         volume = float(np.prod(extent / cell + 1.0))
         if volume > MAX_CELLS:
             cell *= (volume / MAX_CELLS) ** (1.0 / 3.0) * 1.01
