@@ -10,6 +10,7 @@ measured, trained on and shown is what the robot computes.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,11 +47,21 @@ class Frontend:
         self.bev_config = bev if bev is not None else config.bev
         self.preprocessor = Preprocessor(self.preprocess_config)
 
-    def run(self, points: np.ndarray) -> FrontendOutput:
-        """(N,3) float32 points in the submap frame -> preprocessing result and slices."""
+    def run(
+        self,
+        points: np.ndarray,
+        on_preprocessed: Callable[[PreprocessResult], None] | None = None,
+    ) -> FrontendOutput:
+        """(N,3) float32 points in the submap frame -> preprocessing result and slices.
+
+        ``on_preprocessed(result)`` is called between the two halves (the detector starts
+        work that needs only the preprocessing there, to run beside the rasterisation)."""
         start = time.perf_counter()
         result = self.preprocessor.run(points)
         middle = time.perf_counter()
+        if on_preprocessed is not None:
+            on_preprocessed(result)
+            middle = time.perf_counter()
         slices = self.rasterise(result.points)
         end = time.perf_counter()
         return FrontendOutput(result, slices, (middle - start) * 1e3, (end - middle) * 1e3)

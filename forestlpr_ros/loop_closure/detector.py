@@ -27,6 +27,7 @@ import os
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -95,6 +96,8 @@ class LoopClosureDetector:
         )
 
         config = config if config is not None else ForestLPRConfig()
+        from forestlpr_ros.model.inference import available_cores
+
         if extractor is None:
             from forestlpr_ros.model.inference import DescriptorExtractor
 
@@ -102,7 +105,9 @@ class LoopClosureDetector:
             if not isinstance(loaded, LoadedCheckpoint):
                 loaded = load_checkpoint(checkpoint or default_checkpoint_path())
             check_checkpoint_sections(loaded.config, config)
-            extractor = DescriptorExtractor(loaded.model, config)
+            # one core is kept for the geometry, which runs beside the model (prepare())
+            threads = max(1, available_cores() - 1)
+            extractor = DescriptorExtractor(loaded.model, config, threads=threads)
             identity = identity or descriptor_identity(config, loaded.weights_digest)
         elif identity is None:
             identity = getattr(extractor, 'identity', None)
@@ -127,6 +132,12 @@ class LoopClosureDetector:
         self.last_timings_ms: dict[str, float] = {}
         self.last_decision: PolicyDecision | None = None
         self.last_verification: VerificationResult | None = None
+        # the geometry's own thread (see prepare()); none on a single core
+        self._beside_model = (
+            ThreadPoolExecutor(1, thread_name_prefix='forestlpr-geometry')
+            if available_cores() > 1
+            else None
+        )
 
     @classmethod
     def from_checkpoint(
@@ -224,12 +235,23 @@ class LoopClosureDetector:
 
     def prepare(self, points: np.ndarray) -> PreparedSubmap:
         """The per-submap work that needs no database: preprocessing, BEV, descriptor and
-        verification geometry. Bad input raises BadPointCloud."""
-        seen = self.frontend.run(points)
+        verification geometry. Bad input raises BadPointCloud.
+
+        The geometry (and what verifying the submap as a query needs) is built on a thread
+        of its own while the rasterisation and the model run on the other cores (the
+        extractor the detector builds takes all cores but one). ``timings_ms['geometry']``
+        is what it added after the model had finished."""
+        pending: list[Future] = []
+
+        def start_geometry(result: Any) -> None:
+            if self._beside_model is not None:
+                pending.append(self._beside_model.submit(self._query_geometry, result))
+
+        seen = self.frontend.run(points, on_preprocessed=start_geometry)
         times = [time.perf_counter()]
         descriptor = self.extractor.describe(seen.slices)
         times.append(time.perf_counter())
-        geometry = self._prepare_geometry(seen.result)
+        geometry = pending[0].result() if pending else self._query_geometry(seen.result)
         times.append(time.perf_counter())
         timings = {
             'preprocess': seen.preprocess_ms,
@@ -312,6 +334,7 @@ class LoopClosureDetector:
             prepared.descriptor, stamp_ns, self.run_id, pose, points=geometry.points
         )
         assert added == query_id
+        self.verifier.release_query(geometry)
         self._remember(query_id, geometry)
         lap('add', tick)
         timings['total'] = sum(prepared.timings_ms.values()) + (time.perf_counter() - start) * 1e3
@@ -374,6 +397,13 @@ class LoopClosureDetector:
                 f'submap stamp {stamp_ns!r} ns is older than the previous submap '
                 f'({last!r} ns); submaps must arrive in time order (reset() to restart)'
             )
+
+    def _query_geometry(self, result: Any) -> SubmapGeometry:
+        """:meth:`_prepare_geometry` and, with verification on, its query-side data."""
+        geometry = self._prepare_geometry(result)
+        if self.config.verification.enabled:
+            self.verifier.prepare_query(geometry)
+        return geometry
 
     def _prepare_geometry(self, result: Any) -> SubmapGeometry:
         """The verification geometry of a preprocessed submap: band (x, y, h) and the raw

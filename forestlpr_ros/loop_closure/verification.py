@@ -286,23 +286,26 @@ def _correlate(
 
 
 def _best_correlations(
-    rotated: np.ndarray,
+    rotated: np.ndarray | tuple[np.ndarray, np.ndarray],
     targets: np.ndarray,
     max_shift: int,
     sigma_cells: float = 0.0,
     workers: int = 1,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """max over angles and shifts |s_i| <= max_shift of the normalised correlation of the
-    rotated query images (A,n,n) with each target (K,n,n), all high-passed by
+    rotated query images (A,n,n) (or their :func:`_spectra` at :func:`_correlation_length`)
+    with each target (K,n,n), all high-passed by
     ``sigma_cells``: scores (K,) in [-1, 1], and where each is: the angle's index (K,) int
     and the shift (K,2) int in cells (the convention of :func:`_correlate`). The query
     spectra are computed once for all targets, and only the (2 max_shift + 1)^2 shifts
     wanted are transformed back (two small matrix products, :func:`_shift_bases`, instead
     of a whole inverse FFT per angle and target: 6x less time for the re-ranking's 36
     angles x 25 targets at +-4 cells)."""
-    count, n, _ = rotated.shape
-    length = _correlation_length(n, max_shift)
-    spectrum_q, q_norms = _spectra(rotated, length, sigma_cells, workers=workers)
+    length = _correlation_length(targets.shape[1], max_shift)
+    if not isinstance(rotated, tuple):
+        rotated = _spectra(rotated, length, sigma_cells, workers=workers)
+    spectrum_q, q_norms = rotated
+    count = len(spectrum_q)
     spectrum_t, t_norms = _spectra(targets, length, sigma_cells, conjugate=False, workers=workers)
     rows, columns = _shift_bases(length, max_shift)
     half = length // 2 + 1
@@ -539,14 +542,44 @@ class GeometricVerifier:
         if not len(images):
             return np.zeros(0), np.zeros(0)
         config = self.config
-        cell = config.rerank_cell
-        angles = 2 * np.pi * np.arange(config.rerank_yaw_steps) / config.rerank_yaw_steps
-        rotated = rotated_band_images(*self._cells(query, cell), angles, self.bev.size, cell)
-        max_shift = int(np.ceil(config.rerank_max_shift / cell))
+        angles, max_shift, spectra = self._rerank_spectra(query)
         scores, angle_index, _ = _best_correlations(
-            rotated, np.stack(images), max_shift, config.highpass_m / cell, self.workers
-        )
+            spectra, np.stack(images), max_shift, config.highpass_m / config.rerank_cell,
+            self.workers,
+        )  # fmt: skip
         return scores, angles[angle_index]
+
+    def _rerank_spectra(
+        self, query: SubmapGeometry
+    ) -> tuple[np.ndarray, int, tuple[np.ndarray, np.ndarray]]:
+        """(angles, max shift in cells, the :func:`_spectra` of the query's band image
+        rotated through them) of the re-ranking (cached on the query)."""
+        config = self.config
+        cell = config.rerank_cell
+        key = ('rerank_spectra', config.rerank_yaw_steps, config.rerank_max_shift, cell,
+               config.highpass_m)  # fmt: skip
+        if key not in query._cache:
+            angles = 2 * np.pi * np.arange(config.rerank_yaw_steps) / config.rerank_yaw_steps
+            rotated = rotated_band_images(*self._cells(query, cell), angles, self.bev.size, cell)
+            max_shift = int(np.ceil(config.rerank_max_shift / cell))
+            length = _correlation_length(rotated.shape[1], max_shift)
+            spectra = _spectra(rotated, length, config.highpass_m / cell, workers=self.workers)
+            query._cache[key] = (angles, max_shift, spectra)
+        return query._cache[key]
+
+    def prepare_query(self, query: SubmapGeometry) -> None:
+        """Build now what verifying ``query`` needs whichever its candidates turn out to be
+        (its neighbour grid, its rotated re-ranking spectra): the detector does it beside
+        the descriptor, before the database search tells it the candidates."""
+        self._tree(query)
+        self._rerank_spectra(query)
+
+    @staticmethod
+    def release_query(query: SubmapGeometry) -> None:
+        """Drop what only a query uses (neighbour grid, rotated spectra): a stored submap
+        is only ever a match again, and the detector keeps dozens of them."""
+        for key in [k for k in query._cache if k == 'tree' or 'spectra' in str(k)]:
+            del query._cache[key]
 
     # -- stage 2 and 3 ------------------------------------------------------------------
 

@@ -7,7 +7,9 @@ odometry's child frame, so ``world_T_submap`` = the odometry pose). The subscrip
 only converts and validates the cloud, then hands it to a worker thread through a bounded queue:
 the executor never waits for the model, and when the detector falls behind the oldest waiting
 submap is dropped and counted. The worker runs the ROS-free LoopClosureDetector (the same code
-as `forestlpr replay`) and publishes what it finds.
+as `forestlpr replay`) in two stages, one submap apart: the worker prepares a submap
+(preprocessing, BEV, model, geometry: no database) while a second thread, the matcher,
+searches, verifies, stores and publishes the one before, in arrival order.
 
 Publishes (layouts in forestlpr_ros.ros.messages): ``loop_closure_detection``
 (std_msgs/Float64MultiArray ``[newer_stamp_s, older_stamp_s]``, LIO-SAM's input; remap it to
@@ -38,6 +40,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import queue
 import signal
 import sys
 import threading
@@ -156,6 +159,10 @@ class LprNode(Node):
 
         self._worker: threading.Thread | None = None
         self._detector_running = threading.Event()
+        # prepared submaps, one at a time: the worker waits while the matcher is behind
+        self._prepared: queue.Queue = queue.Queue(maxsize=1)
+        self._matcher = threading.Thread(target=self._run_matcher, name='lpr_matcher', daemon=True)
+        self._matcher.start()
         if detector_thread:
             self._worker = threading.Thread(
                 target=self.run_detector, name='lpr_detector', daemon=True
@@ -361,7 +368,8 @@ class LprNode(Node):
     # -- the worker --------------------------------------------------------------------------
 
     def run_detector(self, until: threading.Event | None = None) -> None:
-        """Process queued submaps until :meth:`shutdown` (or ``until`` is set).
+        """Prepare queued submaps until :meth:`shutdown` (or ``until`` is set); the matcher
+        thread takes each from there.
 
         Run it in the thread that built the node: the model's inference path was measured
         there, and torch runs 1.5-2x slower in another thread of the same process (measured:
@@ -375,21 +383,50 @@ class LprNode(Node):
             self._detector_running.clear()
 
     def _work_one(self) -> None:
+        """Prepare the oldest queued submap and hand it to the matcher (waiting while the
+        matcher still has the previous one)."""
         item = self._queue.get(timeout=0.2)
-        if item is not None:
+        if item is None:
+            return
+        prepared = self._guarded(item, self.detector.prepare, item.points)
+        if prepared is None:
+            return
+        while not self._stopping.is_set():
             try:
-                self._process(item)
-            except ForestLPRError as err:
-                self._reject(item.stamp_ns, str(err))
-            except Exception as err:  # the detector must outlive any one submap
-                self._count('errors')
-                self.get_logger().error(
-                    f'detector failed on submap at {item.stamp_ns / NS_PER_S:.3f} s: '
-                    f'{type(err).__name__}: {err}',
-                    throttle_duration_sec=5.0,
-                )
+                self._prepared.put((item, prepared), timeout=0.2)
+                return
+            except queue.Full:
+                continue
 
-    def _process(self, item: SubmapItem) -> None:
+    def _run_matcher(self) -> None:
+        """The second stage: match, store and publish prepared submaps in arrival order,
+        until the node stops and the worker has handed over its last one."""
+        while True:
+            try:
+                item, prepared = self._prepared.get(timeout=0.2)
+            except queue.Empty:
+                if self._stopping.is_set() and not self._detector_running.is_set():
+                    return
+                continue
+            self._guarded(item, self._process, item, prepared)
+
+    def _guarded(self, item: SubmapItem, work: Any, *args: Any) -> Any:
+        """``work(*args)``, or None where it failed on this submap: bad input is counted and
+        skipped, anything else logged as an error; the detector outlives any one submap."""
+        try:
+            return work(*args)
+        except ForestLPRError as err:
+            self._reject(item.stamp_ns, str(err))
+        except Exception as err:
+            self._count('errors')
+            self.get_logger().error(
+                f'detector failed on submap at {item.stamp_ns / NS_PER_S:.3f} s: '
+                f'{type(err).__name__}: {err}',
+                throttle_duration_sec=5.0,
+            )
+        return None
+
+    def _process(self, item: SubmapItem, prepared: Any) -> None:
         pose = None
         if self.config.node.odom_topic:
             # Odometry may arrive after the submap; looking it up now gives it the queue time.
@@ -399,7 +436,7 @@ class LprNode(Node):
             if self._stopping.is_set() and self._queue.closed:
                 return
             self._start_session_on_time_jump(item.stamp_ns)
-            closures = self.detector.process(item.points, item.stamp_ns, pose=pose)
+            closures = self.detector.process_prepared(prepared, item.stamp_ns, pose=pose)
             query_id = self._database_size() - 1
             timings = dict(getattr(self.detector, 'last_timings_ms', {}) or {})
             self._unsaved = True
@@ -586,6 +623,11 @@ class LprNode(Node):
     def _on_reset(self, request: Any, response: Any) -> Any:
         dropped = self._queue.clear()
         with self._lock:
+            try:  # prepared for the map being cleared
+                self._prepared.get_nowait()
+                dropped += 1
+            except queue.Empty:
+                pass
             self.detector.reset()
             self._positions.clear()
             self._marker_pairs.clear()
@@ -607,6 +649,7 @@ class LprNode(Node):
         self._queue.close()
         if self._worker is not None:
             self._worker.join(timeout_s)
+        self._matcher.join(timeout_s)
         if save and self._unsaved and self._database_path is not None:
             try:
                 summary = self.save_database()

@@ -8,6 +8,9 @@ learns from BoW") fixes that in closed form from matching pairs, no gradient ste
 1. ``C_S``: the covariance of the differences of matching descriptors (submaps of one
    training world less than ``--positive-m`` apart, in different sequences or more than
    ``--time-window-s`` apart), shrunk towards its mean variance by ``--shrinkage``;
+   with ``--yaw-pairs K``, also the differences between each submap and K copies of its
+   BEV turned by random yaws (weighted by ``--yaw-weight``), so that what a turn of the
+   robot changes is scaled down too;
 2. ``W = C_S^(-1/2)``: what varies between views of one place is scaled down;
 3. the eigenvectors ``U`` of the covariance of all whitened training descriptors, largest
    first: ``P = U^T W``, and the descriptor becomes ``L2Norm(P (G - m))``, ``m`` the mean
@@ -77,6 +80,27 @@ def fit_whitening(
     return mean, axes[:, ::-1].T @ whiten
 
 
+def describe_turned(
+    model: Any, images: np.ndarray, channels: slice, angles: np.ndarray, batch_size: int = 16
+) -> np.ndarray:
+    """Descriptors (N, D) of cached images (N, S + 1, G, G) turned about the sensor by
+    ``angles`` (N,) radians (image rotation, as the training's augmentation does)."""
+    import torch
+
+    from forestlpr_ros.training.augment import transform_images
+    from forestlpr_ros.training.data import decode_bev
+
+    model.eval()
+    out = []
+    with torch.inference_mode():
+        for i in range(0, images.shape[0], batch_size):
+            batch = torch.from_numpy(decode_bev(images[i : i + batch_size, channels]))
+            turn = torch.from_numpy(angles[i : i + batch_size].astype(np.float32))
+            turned = transform_images(batch, turn).clamp_(0.0, 1.0)
+            out.append(torch.nn.functional.normalize(model(turned).float(), dim=-1).numpy())
+    return np.concatenate(out, axis=0)
+
+
 def whitened_checkpoint(
     checkpoint: str | Path,
     datasets: list[str],
@@ -86,6 +110,9 @@ def whitened_checkpoint(
     positive_m: float = 3.0,
     time_window_s: float = 30.0,
     shrinkage: float = 0.1,
+    yaw_pairs: int = 0,
+    yaw_weight: float = 1.0,
+    seed: int = 0,
     progress: bool = False,
 ) -> dict[str, Any]:
     """Fit the whitening of ``checkpoint`` on ``datasets`` and save the result to ``out``
@@ -121,6 +148,16 @@ def whitened_checkpoint(
         )
         differences.append(stacked[first] - stacked[second])
         pairs_per_world[env] = int(len(first))
+    if yaw_pairs < 0 or not yaw_weight > 0:
+        raise BadDataset(
+            f'need yaw_pairs >= 0 and yaw_weight > 0, got {yaw_pairs!r}, {yaw_weight!r}'
+        )
+    rng = np.random.default_rng(seed)
+    for _ in range(yaw_pairs):
+        for sequence, plain in zip(sequences, described):
+            angles = rng.uniform(-np.pi, np.pi, len(sequence))
+            turned = describe_turned(model, sequence.slices, channels, angles)
+            differences.append(np.sqrt(yaw_weight) * (plain - turned))
     mean, matrix = fit_whitening(np.concatenate(described), np.concatenate(differences), shrinkage)
     whitened_config = dataclasses.replace(config.model, whitening=True)
     result = build_model(whitened_config, config.bev.num_slices, seed=0)
@@ -137,6 +174,8 @@ def whitened_checkpoint(
         'positive_m': positive_m,
         'time_window_s': time_window_s,
         'shrinkage': shrinkage,
+        'yaw_pairs': yaw_pairs,
+        'yaw_weight': yaw_weight,
     }
     metadata = dict(loaded.metadata)
     metadata['whitening'] = fitted
@@ -153,6 +192,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--positive-m', type=float, default=3.0)
     parser.add_argument('--time-window-s', type=float, default=30.0)
     parser.add_argument('--shrinkage', type=float, default=0.1)
+    parser.add_argument(
+        '--yaw-pairs', type=int, default=0, help='turned copies of each submap (0: none)'
+    )
+    parser.add_argument('--yaw-weight', type=float, default=1.0, help='weight of a turned pair')
     parser.add_argument('--threads', type=int, default=0)
     args = parser.parse_args(argv)
     if args.threads > 0:
@@ -168,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
             positive_m=args.positive_m,
             time_window_s=args.time_window_s,
             shrinkage=args.shrinkage,
+            yaw_pairs=args.yaw_pairs,
+            yaw_weight=args.yaw_weight,
             progress=sys.stderr.isatty(),
         )
     except ForestLPRError as err:
