@@ -908,3 +908,29 @@ def test_learned_whitening_turns_apart_what_views_of_one_place_share():
     within = (x[first] - x[second]) @ matrix.T
     np.testing.assert_allclose(within.T @ within / len(within), np.eye(dim), atol=1e-6)
     assert accuracy(x - x.mean(0)) < 0.5 < 0.9 < accuracy((x - mean) @ matrix.T)
+
+
+def test_whitening_turned_pairs_describe_the_turned_images():
+    """The whitening's turned copies (``--yaw-pairs``) are the descriptors of the images as the
+    training's augmentation turns them: unturned at 0, a quarter turn at pi / 2; a weight
+    that is not positive is refused."""
+    from forestlpr_ros.model.network import build_model
+    from forestlpr_ros.training.trainer import _describe_array
+    from forestlpr_ros.training.whitening import describe_turned, whitened_checkpoint
+
+    model = build_model(TINY_MODEL, 3, seed=0).eval()
+    grid = TINY_MODEL.image_size
+    rng = np.random.default_rng(0)
+    images = (rng.random((3, 4, grid, grid)) < 0.2).astype(np.float32)
+    channels = slice(0, 3)
+    plain = _describe_array(model, images, channels)
+    np.testing.assert_allclose(
+        describe_turned(model, images, channels, np.zeros(3)), plain, atol=1e-5
+    )
+    quarter = describe_turned(model, images, channels, np.full(3, math.pi / 2))
+    expected = (images, np.rot90(images, k=1, axes=(2, 3)), np.rot90(images, k=-1, axes=(2, 3)))
+    turned = [_describe_array(model, np.ascontiguousarray(e), channels) for e in expected[1:]]
+    errors = [np.abs(quarter - t).max() for t in turned]
+    assert min(errors) < 1e-4, errors
+    with pytest.raises(BadDataset, match='yaw_weight'):
+        whitened_checkpoint('missing.pt', [], '', 'out.pt', yaw_weight=0.0)

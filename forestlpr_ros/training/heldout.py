@@ -50,7 +50,7 @@ def cache_config(config: ForestLPRConfig) -> ForestLPRConfig:
 
 def score_checkpoints(
     checkpoints: list[str],
-    dataset: str,
+    dataset: str | list[str],
     cache_dir: str,
     *,
     time_window_s: float,
@@ -58,7 +58,8 @@ def score_checkpoints(
     workers: int = 1,
     progress: bool = False,
 ) -> dict[str, Any]:
-    """``{checkpoint path: validation_metrics(...)}`` on the sequences under ``dataset``."""
+    """``{checkpoint path: validation_metrics(...)}`` on the sequences under ``dataset``
+    (one folder or several)."""
     import torch
 
     from forestlpr_ros.model.checkpoint import load_checkpoint
@@ -92,7 +93,9 @@ def score_checkpoints(
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--checkpoint', action='append', required=True, metavar='FILE')
-    parser.add_argument('--dataset', required=True, metavar='DIR')
+    parser.add_argument(
+        '--dataset', action='append', required=True, metavar='DIR', help='repeat for several'
+    )
     parser.add_argument('--cache-dir', required=True, metavar='DIR')
     parser.add_argument('--time-window-s', type=float, default=30.0)
     parser.add_argument('--threshold-m', type=float, default=3.0)

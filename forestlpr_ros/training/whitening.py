@@ -117,6 +117,10 @@ def whitened_checkpoint(
 ) -> dict[str, Any]:
     """Fit the whitening of ``checkpoint`` on ``datasets`` and save the result to ``out``
     (atomically); returns what was fitted on (also written into the checkpoint metadata)."""
+    if yaw_pairs < 0 or not yaw_weight > 0:
+        raise BadDataset(
+            f'need yaw_pairs >= 0 and yaw_weight > 0, got {yaw_pairs!r}, {yaw_weight!r}'
+        )
     import torch
 
     from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
@@ -148,10 +152,6 @@ def whitened_checkpoint(
         )
         differences.append(stacked[first] - stacked[second])
         pairs_per_world[env] = int(len(first))
-    if yaw_pairs < 0 or not yaw_weight > 0:
-        raise BadDataset(
-            f'need yaw_pairs >= 0 and yaw_weight > 0, got {yaw_pairs!r}, {yaw_weight!r}'
-        )
     rng = np.random.default_rng(seed)
     for _ in range(yaw_pairs):
         for sequence, plain in zip(sequences, described):

@@ -3,7 +3,7 @@
 The submap's points are rotated about the sensor's z axis (the real thing, not a rotated
 image), preprocessed and rasterised again, and described; the score is the cosine similarity
 to the unrotated submap's descriptor, averaged over rotations and submaps. The training
-issue asks for >= 0.95.
+issue asks for a mean of >= 0.97.
 
 ``python -m forestlpr_ros.training.yaw --checkpoint FILE --dataset DIR [--count 8]
 [--angles 8] [--json]``
