@@ -7,12 +7,12 @@ from below and would snag on them. Both methods are statistical outlier removal 
 - ``'statistical'`` (exact, as PCL): d(p) = the mean distance from p to its k nearest other
   points; p is dropped when d(p) > mean(d) + std_ratio * std(d) over the cloud. A KD-tree
   k-NN over 300k dense points costs ~0.7 s here, so this is an option, not the default.
-- ``'voxel'`` (default, ~10 ms for 300k points): the same rule on a k-NN distance estimated
+- ``'voxel'`` (default, ~15 ms for 300k points): the same rule on a k-NN distance estimated
   from a voxel grid instead of a KD-tree. With n(p) the number of other points in the
   3 x 3 x 3 block of cubic cells of side ``voxel_size`` around p's cell (a block of side
   s = 3 voxel_size), d(p) is estimated as ``s * ((k + 1) / (n(p) + 1)) ** (1/3)``: the side of
-  a cube holding k + 1 points at the density the block shows. One ``bincount`` and a
-  separable box sum on a dense grid compute all n(p).
+  a cube holding k + 1 points at the density the block shows. One compiled pass (numba)
+  counts the points per cell of a dense grid and sums each occupied cell's block once.
 
 Like SOR, the voxel rule adapts to the cloud's density (a sparse cloud is not thinned out
 just for being sparse). On forest-like clouds of 30k-300k points it keeps or drops the same
@@ -22,6 +22,7 @@ points as exact SOR for >98.5% of them and catches ~90% of the planted isolated 
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from forestlpr_ros.config import DenoiseConfig
@@ -42,61 +43,69 @@ def voxel_neighbour_counts(points: np.ndarray, voxel_size: float) -> np.ndarray:
 
 
 def _block_counts(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """Points (N,) in the 3x3x3 cell block around each point, itself included.
-
-    uint16 where no block can exceed it, else int32: the counting passes move half the
-    bytes, and :func:`voxel_outlier_mask` uses these directly.
-    """
+    """Points (N,) int32 in the 3x3x3 cell block around each point, itself included."""
     if len(points) == 0:
         return np.zeros(0, dtype=np.int32)
-    ijk = [_voxel_index(points[:, axis], voxel_size) for axis in range(3)]
-    # +2: an empty border on both sides, so the box sum needs no bounds checks.
-    dims = [int(index.max()) + 3 for index in ijk]
-    cells = dims[0] * dims[1] * dims[2]
-    # The flat index of (i + 1, j + 1, k + 1), computed in place in the first column.
-    flat = ijk[0].astype(np.int32 if cells < 2**31 else np.int64, copy=False)
-    flat *= dims[1]
-    flat += ijk[1]
-    flat *= dims[2]
-    flat += ijk[2]
-    flat += (dims[1] + 1) * dims[2] + 1
-    if cells > _MAX_CELLS:
-        return _sparse_block_counts(flat.astype(np.int64), np.array(dims, dtype=np.int64))
-    occupancy = np.bincount(flat, minlength=cells)
-    # A block holds at most 27 times the fullest cell (a 0.5 m cell of a 300k-point
-    # submap holds ~1-2k points).
-    small = 27 * int(occupancy.max()) <= np.iinfo(np.uint16).max
-    grid = occupancy.astype(np.uint16 if small else np.int32).reshape(dims)
-    return _block_sums(grid).ravel().take(flat)
+    ijk, dims = _cell_indices(np.ascontiguousarray(points), float(voxel_size))
+    if int(np.prod(dims)) > _MAX_CELLS:
+        # the flat index of (i + 1, j + 1, k + 1): an empty border on both sides
+        flat = ((ijk[:, 0] + 1) * dims[1] + ijk[:, 1] + 1) * dims[2] + ijk[:, 2] + 1
+        return _sparse_block_counts(flat, dims)
+    return _dense_block_counts(ijk, dims)
 
 
-def _voxel_index(column: np.ndarray, voxel_size: float) -> np.ndarray:
-    """Cell index (N,) along one axis, ``int((c - min(c)) / voxel_size)`` in float64.
+@numba.njit(cache=True, nogil=True)
+def _cell_indices(points, voxel_size):
+    """(N,3) int64 cell indices ``int((c - min(c)) / voxel_size)`` per axis (in float64, as
+    numpy would compute them) and the grid's dims (largest index + 3: an empty border)."""
+    n = points.shape[0]
+    low = np.full(3, np.inf)
+    for i in range(n):
+        for a in range(3):
+            low[a] = min(low[a], np.float64(points[i, a]))
+    scale = 1.0 / voxel_size
+    ijk = np.empty((n, 3), np.int64)
+    top = np.zeros(3, np.int64)
+    for i in range(n):
+        for a in range(3):
+            cell = np.int64((np.float64(points[i, a]) - low[a]) * scale)
+            ijk[i, a] = cell
+            top[a] = max(top[a], cell)
+    return ijk, top + 3
 
-    In place on one float64 copy of the column (no further point-sized temporaries);
-    int32 unless the index could exceed it.
-    """
-    values = column.astype(np.float64)
-    values -= values.min()
-    values *= 1.0 / voxel_size
-    return values.astype(np.int32 if values.max() < 2**30 else np.int64)
+
+@numba.njit(cache=True, nogil=True)
+def _dense_block_counts(ijk, dims):
+    """Block counts on a dense occupancy grid; each occupied cell's 27-cell sum is computed
+    once, by its first point (a 60 m submap at 0.5 m: ~1M cells, a tenth occupied)."""
+    n = ijk.shape[0]
+    d1, d2 = dims[1], dims[2]
+    occupancy = np.zeros(dims[0] * d1 * d2, np.int32)
+    flat = np.empty(n, np.int64)
+    for i in range(n):
+        cell = ((ijk[i, 0] + 1) * d1 + ijk[i, 1] + 1) * d2 + ijk[i, 2] + 1
+        flat[i] = cell
+        occupancy[cell] += 1
+    block = np.full(occupancy.shape[0], -1, np.int32)
+    out = np.empty(n, np.int32)
+    for i in range(n):
+        cell = flat[i]
+        total = block[cell]
+        if total < 0:
+            total = 0
+            for di in (-d1 * d2, 0, d1 * d2):
+                for dj in (-d2, 0, d2):
+                    middle = cell + di + dj
+                    total += occupancy[middle - 1] + occupancy[middle] + occupancy[middle + 1]
+            block[cell] = total
+        out[i] = total
+    return out
 
 
-def _block_sums(grid: np.ndarray) -> np.ndarray:
-    """Sum of each interior cell's 3 x 3 x 3 block of an int (D0, D1, D2) grid.
-
-    Separable: three passes of three-cell sums, each only over the cells the next pass or
-    the result reads (the border of the output is left unset). The input is overwritten.
-    """
-    other = np.empty_like(grid)
-    inner = slice(1, -1)
-    np.add(grid[:-2], grid[inner], out=other[inner])
-    other[inner] += grid[2:]
-    np.add(other[inner, :-2], other[inner, inner], out=grid[inner, inner])
-    grid[inner, inner] += other[inner, 2:]
-    np.add(grid[inner, inner, :-2], grid[inner, inner, inner], out=other[inner, inner, inner])
-    other[inner, inner, inner] += grid[inner, inner, 2:]
-    return other
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the kernels now, for float32 and float64 points."""
+    for dtype in (np.float32, np.float64):
+        _block_counts(np.zeros((2, 3), dtype), 0.5)
 
 
 def _sparse_block_counts(flat: np.ndarray, dims: np.ndarray) -> np.ndarray:

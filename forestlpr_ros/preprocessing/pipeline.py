@@ -30,6 +30,7 @@ import numpy as np
 
 from forestlpr_ros.config import PreprocessConfig
 from forestlpr_ros.errors import BadPointCloud
+from forestlpr_ros.preprocessing import denoise
 from forestlpr_ros.preprocessing.denoise import outlier_mask
 from forestlpr_ros.preprocessing.ground import segment_ground
 from forestlpr_ros.preprocessing.height import normalise_heights
@@ -102,6 +103,7 @@ class Preprocessor:
 
     def __init__(self, config: PreprocessConfig | None = None) -> None:
         self.config = config or PreprocessConfig()
+        denoise.warm_up()  # the compiled kernels load now, not on the first submap
 
     def run(self, points: np.ndarray) -> PreprocessResult:
         """Points (N,3) in the submap frame (sensor at the origin, z up, metres)."""
