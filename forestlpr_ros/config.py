@@ -191,7 +191,10 @@ class ModelConfig:
     ``pooling='rings'`` (polar stem only) adds a per-ring summary of the patch tokens to the
     paper's GeM aggregation (forestlpr_ros.model.network.RingPooling). ``whitening``: the
     descriptor passes through a linear whitening fitted on training descriptors in closed
-    form (forestlpr_ros.training.whitening).
+    form (forestlpr_ros.training.whitening). ``yaw_phases`` P > 1 (polar stem): the descriptor
+    is the mean of those of the BEV turned by 0, 1/P, ..., (P-1)/P of a sector (before the
+    whitening): a turn inside a sector moves content across the patch borders, and P
+    phases cost P forward passes (one batch).
     """
 
     WHERE: ClassVar[str] = 'model'
@@ -221,6 +224,9 @@ class ModelConfig:
     whitening: bool = setting(
         False, '', 'a learned whitening of the descriptor (fitted after training)'
     )
+    yaw_phases: int = setting(
+        1, '[1, 8]', 'descriptors averaged over the BEV turned by fractions of a polar sector'
+    )
 
     def __post_init__(self) -> None:
         self.levels = tuple(self.levels)
@@ -237,6 +243,10 @@ class ModelConfig:
         require(
             self.pooling == 'gem' or self.stem == 'polar',
             "model.pooling 'rings' needs model.stem 'polar' (tokens on rings x sectors)",
+        )
+        require(
+            self.yaw_phases == 1 or self.stem == 'polar',
+            "model.yaw_phases > 1 needs model.stem 'polar' (its phases are of a sector)",
         )
         require(
             all(1 <= level <= self.depth for level in self.levels),

@@ -322,6 +322,38 @@ def test_ring_pooling_is_unchanged_by_a_quarter_turn_and_starts_as_the_gem_model
         tiny(pooling='rings')
 
 
+def test_yaw_phases_average_the_descriptors_of_turns_inside_a_sector():
+    """``model.yaw_phases`` P: the descriptor is the normalised sum of the unwhitened
+    descriptors of the BEV turned by k / P of a sector (one batch), then whitened; polar
+    stem only."""
+    import dataclasses
+    import math
+
+    from forestlpr_ros.model.network import transform_images
+    from forestlpr_ros.training.trainer import transfer_weights
+
+    single = build_model(tiny('single', stem='polar', pooling='rings'), 5, seed=0).eval()
+    config = dataclasses.replace(single.config, yaw_phases=2, whitening=True)
+    phased = build_model(config, 5, seed=1).eval()
+    slices = bev_batch(3, 5, 32)
+    with torch.no_grad():
+        single.azimuth_bias.azimuth.normal_(0.0, 1.0)
+        single.ring_projection.weight.normal_(0.0, 1.0)
+        transfer_weights(single, phased)
+        mean = torch.randn(16) * 0.1
+        matrix = torch.eye(16) + 0.1 * torch.randn(16, 16)
+        phased.whitening_mean.copy_(mean)
+        phased.whitening_matrix.copy_(matrix)
+        half_sector = torch.full((3,), math.pi / 4)  # half of one of 4 sectors
+        turned = transform_images(slices, half_sector).clamp(0.0, 1.0)
+        both = F.normalize(single(slices) + single(turned), dim=-1)
+        expected = F.normalize((both - mean) @ matrix.T, dim=-1)
+        torch.testing.assert_close(phased(slices), expected, rtol=0, atol=1e-5)
+        assert (phased(slices) - single(slices)).abs().max() > 1e-3
+    with pytest.raises(BadConfig, match='yaw_phases'):
+        tiny(yaw_phases=2)
+
+
 def test_polar_image_rows_are_rings_and_a_turn_shifts_its_columns():
     from forestlpr_ros.model.network import PolarStem
 

@@ -299,6 +299,25 @@ class CircularAzimuthBias(nn.Module):
         return bias[None].to(dtype)
 
 
+def transform_images(
+    images: torch.Tensor, angles: torch.Tensor, shifts: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Rotate BEV images about their centre by ``angles`` radians, then shift them.
+
+    images (M, C, G, G) float32, angles (M,), shifts (M, 2) in units of half the image
+    width (x right, y down) -> (M, C, G, G); bilinear, zeros outside. A rotation of the image
+    is a rotation of the submap about z, since the grid is centred on the sensor.
+    """
+    cos, sin = torch.cos(angles), torch.sin(angles)
+    zero = torch.zeros_like(cos)
+    tx, ty = (zero, zero) if shifts is None else (shifts[:, 0], shifts[:, 1])
+    theta = torch.stack(
+        [torch.stack([cos, -sin, tx], dim=1), torch.stack([sin, cos, ty], dim=1)], dim=1
+    )
+    grid = F.affine_grid(theta, list(images.shape), align_corners=False)
+    return F.grid_sample(images, grid, mode='bilinear', padding_mode='zeros', align_corners=False)
+
+
 class ForestLPR(nn.Module):
     """BEV slices ``(B, S, H, W)`` float32 in [0, 1] -> descriptors ``(B, D)``, unit L2 norm.
 
@@ -437,8 +456,10 @@ class ForestLPR(nn.Module):
             return tokens.amax(dim=1)
         return tokens[:, 0]
 
-    def aggregate(self, tokens: torch.Tensor) -> torch.Tensor:
-        """Fused tokens ``(B, T, F)`` -> ``G`` ``(B, D)`` (paper Eq. 5-6)."""
+    def aggregate(self, tokens: torch.Tensor, phases: int = 1) -> torch.Tensor:
+        """Fused tokens ``(B, T, F)`` -> ``G`` ``(B, D)`` (paper Eq. 5-6); with ``phases`` P,
+        the batch holds P turned copies of B / P submaps, phase-major, whose descriptors are
+        averaged before the whitening."""
         global_feature = torch.cat([tokens[:, 0], tokens[:, 1], self.gem(tokens[:, 2:])], dim=-1)
         global_feature = F.normalize(global_feature, dim=-1)
         descriptor = self.projection(global_feature)
@@ -446,6 +467,9 @@ class ForestLPR(nn.Module):
             rings = F.normalize(self.ring_pooling(tokens[:, 2:]), dim=-1)
             descriptor = descriptor + self.ring_projection(rings)
         descriptor = F.normalize(descriptor, dim=-1)
+        if phases > 1:
+            descriptor = descriptor.reshape(phases, -1, descriptor.shape[-1]).sum(dim=0)
+            descriptor = F.normalize(descriptor, dim=-1)
         if self.config.whitening:
             whitened = (descriptor - self.whitening_mean.to(descriptor.dtype)) @ (
                 self.whitening_matrix.to(descriptor.dtype).T
@@ -455,10 +479,26 @@ class ForestLPR(nn.Module):
 
     def forward(self, slices: torch.Tensor) -> torch.Tensor:
         self._check_input(slices)
+        phases = self.config.yaw_phases
+        if phases > 1:
+            slices = self.turned_phases(slices)
         batch = slices.shape[0]
         tokens = self.tokens(self.images(slices))
         tokens = tokens.reshape(batch, -1, *tokens.shape[1:])
-        return self.aggregate(self.fuse(tokens))
+        return self.aggregate(self.fuse(tokens), phases)
+
+    def turned_phases(self, slices: torch.Tensor) -> torch.Tensor:
+        """``(B, S, G, G)`` -> ``(P B, S, G, G)``: the slices turned by k / P of a polar
+        sector for k = 0 .. P - 1 (``model.yaw_phases`` = P), phase-major."""
+        phases = self.config.yaw_phases
+        sector = 2.0 * math.pi * self.config.patch_size / self.config.image_size
+        copies = [slices]
+        for k in range(1, phases):
+            angles = torch.full(
+                (slices.shape[0],), sector * k / phases, dtype=slices.dtype, device=slices.device
+            )
+            copies.append(transform_images(slices, angles).clamp(0.0, 1.0))
+        return torch.cat(copies)
 
 
 def build_model(config: ModelConfig, num_slices: int, seed: int | None = None) -> ForestLPR:

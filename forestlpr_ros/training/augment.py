@@ -24,28 +24,9 @@ import math
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
+from forestlpr_ros.model.network import transform_images
 from forestlpr_ros.training.config import TrainingConfig
-
-
-def transform_images(
-    images: torch.Tensor, angles: torch.Tensor, shifts: torch.Tensor | None = None
-) -> torch.Tensor:
-    """Rotate BEV images about their centre by ``angles`` radians, then shift them.
-
-    images (M, C, G, G) float32, angles (M,), shifts (M, 2) in units of half the image
-    width (x right, y down) -> (M, C, G, G); bilinear, zeros outside. A rotation of the image
-    is a rotation of the submap about z, since the grid is centred on the sensor.
-    """
-    cos, sin = torch.cos(angles), torch.sin(angles)
-    zero = torch.zeros_like(cos)
-    tx, ty = (zero, zero) if shifts is None else (shifts[:, 0], shifts[:, 1])
-    theta = torch.stack(
-        [torch.stack([cos, -sin, tx], dim=1), torch.stack([sin, cos, ty], dim=1)], dim=1
-    )
-    grid = F.affine_grid(theta, list(images.shape), align_corners=False)
-    return F.grid_sample(images, grid, mode='bilinear', padding_mode='zeros', align_corners=False)
 
 
 def _sector_mask(grid: int, centre: float, width: float) -> np.ndarray:

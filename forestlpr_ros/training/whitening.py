@@ -10,7 +10,8 @@ learns from BoW") fixes that in closed form from matching pairs, no gradient ste
    ``--time-window-s`` apart), shrunk towards its mean variance by ``--shrinkage``;
    with ``--yaw-pairs K``, also the differences between each submap and K copies of its
    BEV turned by random yaws (weighted by ``--yaw-weight``), so that what a turn of the
-   robot changes is scaled down too;
+   robot changes is scaled down too; ``--yaw-phases P`` fits the whitening of the model
+   with ``model.yaw_phases`` P (its descriptors averaged over P turns inside a sector);
 2. ``W = C_S^(-1/2)``: what varies between views of one place is scaled down;
 3. the eigenvectors ``U`` of the covariance of all whitened training descriptors, largest
    first: ``P = U^T W``, and the descriptor becomes ``L2Norm(P (G - m))``, ``m`` the mean
@@ -112,6 +113,7 @@ def whitened_checkpoint(
     shrinkage: float = 0.1,
     yaw_pairs: int = 0,
     yaw_weight: float = 1.0,
+    yaw_phases: int = 0,
     seed: int = 0,
     progress: bool = False,
 ) -> dict[str, Any]:
@@ -133,7 +135,8 @@ def whitened_checkpoint(
     config = loaded.config
     base = cache_config(config)
     channels = checkpoint_channels(config, base)
-    unwhitened = dataclasses.replace(config.model, whitening=False)
+    phases = yaw_phases or config.model.yaw_phases
+    unwhitened = dataclasses.replace(config.model, whitening=False, yaw_phases=phases)
     model = build_model(unwhitened, config.bev.num_slices, seed=0)
     transfer_weights(loaded.model, model)
     sequences = load_cached_dataset(datasets, base, cache_dir, voxel_size=2.0, progress=progress)
@@ -159,7 +162,7 @@ def whitened_checkpoint(
             turned = describe_turned(model, sequence.slices, channels, angles)
             differences.append(np.sqrt(yaw_weight) * (plain - turned))
     mean, matrix = fit_whitening(np.concatenate(described), np.concatenate(differences), shrinkage)
-    whitened_config = dataclasses.replace(config.model, whitening=True)
+    whitened_config = dataclasses.replace(config.model, whitening=True, yaw_phases=phases)
     result = build_model(whitened_config, config.bev.num_slices, seed=0)
     transfer_weights(model, result)
     with torch.no_grad():
@@ -176,6 +179,7 @@ def whitened_checkpoint(
         'shrinkage': shrinkage,
         'yaw_pairs': yaw_pairs,
         'yaw_weight': yaw_weight,
+        'yaw_phases': phases,
     }
     metadata = dict(loaded.metadata)
     metadata['whitening'] = fitted
@@ -196,6 +200,12 @@ def main(argv: list[str] | None = None) -> int:
         '--yaw-pairs', type=int, default=0, help='turned copies of each submap (0: none)'
     )
     parser.add_argument('--yaw-weight', type=float, default=1.0, help='weight of a turned pair')
+    parser.add_argument(
+        '--yaw-phases',
+        type=int,
+        default=0,
+        help="the result's model.yaw_phases (0: the checkpoint's); the fit describes with it",
+    )
     parser.add_argument('--threads', type=int, default=0)
     args = parser.parse_args(argv)
     if args.threads > 0:
@@ -213,6 +223,7 @@ def main(argv: list[str] | None = None) -> int:
             shrinkage=args.shrinkage,
             yaw_pairs=args.yaw_pairs,
             yaw_weight=args.yaw_weight,
+            yaw_phases=args.yaw_phases,
             progress=sys.stderr.isatty(),
         )
     except ForestLPRError as err:
