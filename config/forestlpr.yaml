@@ -57,6 +57,7 @@ model:
   pooling: rings
   gem_p: 3.0
   whitening: true
+  yaw_phases: 1
 database:
   index: flat
   hnsw_m: 32
