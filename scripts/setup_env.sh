@@ -34,6 +34,7 @@ from forestlpr_ros.model.timm_compat import import_timm; import_timm()' \
 # on a 2-core machine), so the first node, test or demo only loads them.
 echo '>> compiling the numba kernels'
 "$VENV/bin/python" -c 'from forestlpr_ros.loop_closure import voxels; voxels.warm_up()
-from forestlpr_ros.preprocessing import denoise; denoise.warm_up()' \
+from forestlpr_ros.preprocessing import denoise; denoise.warm_up()
+from forestlpr_ros.preprocessing import height; height.warm_up()' \
   || { echo 'numba kernel compilation failed' >&2; exit 1; }
 touch "$VENV/.installed"

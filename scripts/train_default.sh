@@ -12,6 +12,7 @@
 #   scripts/train_default.sh worlds     # simulate the campaign's 32+ worlds in the background
 #   scripts/train_default.sh campaign   # the campaign recipe on every finished world (--resume)
 #   scripts/train_default.sh whiten     # fit the campaign checkpoint's descriptor whitening
+#   scripts/train_default.sh distill    # teach one pass the yaw-averaged descriptor, whiten it
 #
 # Sized for a 2-core CPU. Measured 2026-12-15 (the ablation run, same recipe, beside an
 # evaluation): simulating the train, validation and evaluation worlds 7 min (two processes),
@@ -201,6 +202,31 @@ whiten() {
     --time-window-s "$TIME_WINDOW_S" --threads "${CAMPAIGN_THREADS:-2}"
 }
 
+# The yaw-averaged teacher distilled into one forward pass (forestlpr_ros.training.distill):
+# the teacher (DISTILL_TEACHER, default the shipped weights) run with DISTILL_PHASES turns
+# inside a polar sector gives each cached BEV of the campaign's first 16 worlds its target;
+# the student, the same network with one phase, learns it from randomly turned copies; then
+# its whitening is fitted on the same worlds: $RUNS/distill/whitened.pt.
+DISTILL_TEACHER=${DISTILL_TEACHER:-forestlpr_ros/weights/forestlpr_cpu.pt}
+DISTILL_SEEDS=${DISTILL_SEEDS:-"101 102 103 104"}
+DISTILL_PHASES=${DISTILL_PHASES:-4}
+DISTILL_STEPS=${DISTILL_STEPS:-800}
+DISTILL_OUT=${DISTILL_OUT:-$RUNS/distill}
+
+distill() {
+  local worlds=()
+  for seed in $DISTILL_SEEDS; do
+    for preset in $PRESETS; do worlds+=(--dataset "$DATA/train/${preset}_s$seed"); done
+  done
+  $NICE $PY -m forestlpr_ros.training.distill --checkpoint "$DISTILL_TEACHER" "${worlds[@]}" \
+    --cache-dir "$CACHE" --out "$DISTILL_OUT" --phases "$DISTILL_PHASES" \
+    --steps "$DISTILL_STEPS" --batch-size 16 --lr 1e-4 --threads "${CAMPAIGN_THREADS:-2}" \
+    --resume
+  $NICE $PY -m forestlpr_ros.training.whitening --checkpoint "$DISTILL_OUT/last.pt" \
+    "${worlds[@]}" --cache-dir "$CACHE" --out "$DISTILL_OUT/whitened.pt" \
+    --time-window-s "$TIME_WINDOW_S" --threads "${CAMPAIGN_THREADS:-2}"
+}
+
 train() {
   # shellcheck disable=SC2046
   $FL train $(train_args) --cache-dir "$CACHE" --out "$RUNS/cpu" --preset cpu \
@@ -257,6 +283,7 @@ case "$STEP" in
   worlds-now) worlds_now ;;
   campaign) campaign ;;
   whiten) whiten ;;
+  distill) distill ;;
   all) data; train; evaluate; ablation ;;
   *) echo "usage: $0 [all|data|train|evaluate|ablation|levers|worlds|campaign|whiten]" >&2; exit 2 ;;
 esac

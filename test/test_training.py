@@ -934,3 +934,80 @@ def test_whitening_turned_pairs_describe_the_turned_images():
     assert min(errors) < 1e-4, errors
     with pytest.raises(BadDataset, match='yaw_weight'):
         whitened_checkpoint('missing.pt', [], '', 'out.pt', yaw_weight=0.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# distilling the yaw-averaged teacher into one pass
+
+
+def _polar_teacher(tmp_path):
+    from dataclasses import replace
+
+    from forestlpr_ros.model.checkpoint import save_checkpoint
+    from forestlpr_ros.model.network import build_model
+
+    config = ForestLPRConfig(model=replace(TINY_MODEL, stem='polar', pooling='rings'))
+    path = tmp_path / 'teacher.pt'
+    model = build_model(config.model, 5, seed=3)
+    with torch.no_grad():  # trained-looking attention bias, so that turns change the output
+        model.azimuth_bias.azimuth.normal_(0.0, 0.5)
+    save_checkpoint(path, model, config)
+    return path
+
+
+def test_distillation_targets_are_the_teachers_phase_average(tmp_path, sequences) -> None:
+    """The targets are the teacher's descriptors with P phases (before any whitening), the
+    student a one-phase unwhitened checkpoint of the same network."""
+    from dataclasses import replace
+
+    from forestlpr_ros.model.checkpoint import load_checkpoint
+    from forestlpr_ros.model.network import build_model
+    from forestlpr_ros.training.distill import STUDENT_FILE, TARGETS_FILE, distill
+    from forestlpr_ros.training.trainer import _describe_array, transfer_weights
+
+    teacher_path = _polar_teacher(tmp_path)
+    out = tmp_path / 'distill'
+    summary = distill(
+        teacher_path, sequences[:2], out, phases=3, steps=2, batch_size=4, save_every=2,
+        probe_every=2, probe_count=6, log=lambda line: None,
+    )  # fmt: skip
+    assert summary['step'] == 2 and 0.0 <= summary['loss'] <= 2.0
+    assert -1.0 <= summary['cos_to_teacher'] <= 1.0
+    targets = np.load(out / TARGETS_FILE)
+    assert targets.shape == (48, TINY_MODEL.output_dim)
+    teacher = load_checkpoint(teacher_path)
+    phased = build_model(replace(teacher.config.model, yaw_phases=3), 5, seed=0)
+    transfer_weights(teacher.model, phased)
+    expected = _describe_array(phased, sequences[1].slices[:5], slice(0, 5))
+    np.testing.assert_allclose(targets[24:29], expected, atol=1e-5)
+    one_phase = _describe_array(teacher.model, sequences[1].slices[:5], slice(0, 5))
+    assert np.abs(targets[24:29] - one_phase).max() > 1e-3  # the phases do change it
+    student = load_checkpoint(out / STUDENT_FILE)
+    assert student.config.model.yaw_phases == 1 and not student.config.model.whitening
+    assert student.metadata['distillation']['phases'] == 3
+
+
+def test_distillation_resumes_exactly_and_refuses_bad_arguments(tmp_path, sequences) -> None:
+    from forestlpr_ros.model.checkpoint import load_checkpoint
+    from forestlpr_ros.training.distill import STUDENT_FILE, distill
+
+    teacher_path = _polar_teacher(tmp_path)
+    common = dict(phases=2, batch_size=4, save_every=2, probe_every=4, probe_count=4)
+    quiet = dict(log=lambda line: None)
+    distill(teacher_path, sequences, tmp_path / 'whole', steps=4, **common, **quiet)
+    distill(teacher_path, sequences, tmp_path / 'parts', steps=2, **common, **quiet)
+    distill(teacher_path, sequences, tmp_path / 'parts', steps=4, resume=True, **common, **quiet)
+    whole = load_checkpoint(tmp_path / 'whole' / STUDENT_FILE)
+    parts = load_checkpoint(tmp_path / 'parts' / STUDENT_FILE)
+    assert whole.weights_digest == parts.weights_digest
+    with pytest.raises(BadDataset, match='at least 2 yaw phases'):
+        distill(teacher_path, sequences, tmp_path / 'x', phases=1, **quiet)
+    with pytest.raises(BadDataset, match='fewer than a batch'):
+        distill(teacher_path, sequences[:1], tmp_path / 'x', batch_size=100, **quiet)
+    from forestlpr_ros.model.checkpoint import save_checkpoint
+    from forestlpr_ros.model.network import build_model
+
+    patch = tmp_path / 'patch.pt'
+    save_checkpoint(patch, build_model(TINY_MODEL, 5, seed=0), ForestLPRConfig(model=TINY_MODEL))
+    with pytest.raises(BadCheckpoint, match='polar stem'):
+        distill(patch, sequences, tmp_path / 'x', **quiet)

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import functools
 
+import numba
 import numpy as np
 
 from forestlpr_ros.config import HeightConfig
@@ -141,44 +142,25 @@ def heights_terrain(
     cell = config.terrain_cell
     # Centre (i, j) of the terrain grid sits at ((i + 0.5) cell, (j + 0.5) cell); the grid
     # spans the points' stencils and everything the ground within R can reach.
-    # In place where the formula allows: fewer fresh arrays of the points' size.
-    scale = np.float32(1.0 / cell)
-    tx = np.multiply(points[:, 0], scale, dtype=np.float32)
-    ty = np.multiply(points[:, 1], scale, dtype=np.float32)
-    tx -= np.float32(0.5)
-    ty -= np.float32(0.5)
-    i = np.floor(tx)
-    j = np.floor(ty)
-    tx -= i
-    ty -= j
+    ci, cj, tx, ty, low, high = _point_cells(points, np.float32(1.0 / cell))
     reach = int(np.ceil(config.radius / cell)) + 1
     gi = np.floor(ground[:, 0] / cell - 0.5).astype(np.int64)
     gj = np.floor(ground[:, 1] / cell - 0.5).astype(np.int64)
-    i0 = min(int(i.min()), int(gi.min()) - reach)
-    j0 = min(int(j.min()), int(gj.min()) - reach)
+    i0 = min(int(low[0]), int(gi.min()) - reach)
+    j0 = min(int(low[1]), int(gj.min()) - reach)
     shape = (
-        max(int(j.max()) + 2, int(gj.max()) + reach + 1) - j0,
-        max(int(i.max()) + 2, int(gi.max()) + reach + 1) - i0,
+        max(int(high[1]) + 2, int(gj.max()) + reach + 1) - j0,
+        max(int(high[0]) + 2, int(gi.max()) + reach + 1) - i0,
     )
     cols = shape[1]
-    if shape[0] * cols < 2**24:  # whole numbers below 2^24: float32 arithmetic is exact
-        j -= np.float32(j0)  # relative first: every intermediate stays below rows * cols
-        j *= np.float32(cols)
-        i -= np.float32(i0)
-        j += i
-        flat = j.astype(np.intp)
-    else:
-        flat = (j - j0).astype(np.intp) * cols + (i - i0).astype(np.intp)
     # Centres some point's stencil (its cell's lower-left centre and the three beyond) uses.
     needed = np.zeros(shape, dtype=bool)
-    needed.ravel()[flat] = True
+    flat = _flat_cells(ci, cj, i0, j0, cols, needed.ravel())
     needed[:, 1:] |= needed[:, :-1]
     needed[1:, :] |= needed[:-1, :]
     grid, grid_valid = _grid_elevation(ground, (i0, j0), shape, needed, config)
     grid = grid.astype(np.float32).ravel()
-    stencils = _stencils(grid, cols)
-    h = _bilinear(stencils, flat, tx, ty)
-    np.subtract(points[:, 2], h, out=h, dtype=np.float32)
+    h = _heights_above(grid, cols, flat, tx, ty, points)
     valid = np.ones(len(points), dtype=bool)
     # Where a stencil has centres without ground, renormalise over the centres that have it.
     if not grid_valid[needed].all():
@@ -191,7 +173,7 @@ def heights_terrain(
         )
         partial = np.flatnonzero(~full.ravel()[flat])
         sub = flat[partial]
-        numerator = _bilinear(stencils, sub, tx[partial], ty[partial])
+        numerator = _bilinear(_stencils(grid, cols), sub, tx[partial], ty[partial])
         weights = grid_valid.astype(np.float32).ravel()
         denominator = _bilinear(_stencils(weights, cols), sub, tx[partial], ty[partial])
         ok = denominator > 1e-6
@@ -200,6 +182,71 @@ def heights_terrain(
         )
         valid[partial] = ok
     return h, valid
+
+
+@numba.njit(cache=True, nogil=True)
+def _point_cells(points, scale):
+    """Each point's terrain cell (ci, cj) int64 (the centre at its lower left) and its place
+    in it (tx, ty) float32 in [0, 1), plus the (i, j) minima and maxima of the cells. The
+    arithmetic is float32, as the interpolation: positions to ~4 um at 30 m."""
+    n = points.shape[0]
+    ci = np.empty(n, np.int64)
+    cj = np.empty(n, np.int64)
+    tx = np.empty(n, np.float32)
+    ty = np.empty(n, np.float32)
+    low = np.array([2**62, 2**62], np.int64)
+    high = np.array([-(2**62), -(2**62)], np.int64)
+    half = np.float32(0.5)
+    for p in range(n):
+        u = np.float32(points[p, 0]) * scale - half
+        v = np.float32(points[p, 1]) * scale - half
+        fu = np.floor(u)
+        fv = np.floor(v)
+        tx[p] = u - fu
+        ty[p] = v - fv
+        i = np.int64(fu)
+        j = np.int64(fv)
+        ci[p] = i
+        cj[p] = j
+        low[0] = min(low[0], i)
+        low[1] = min(low[1], j)
+        high[0] = max(high[0], i)
+        high[1] = max(high[1], j)
+    return ci, cj, tx, ty, low, high
+
+
+@numba.njit(cache=True, nogil=True)
+def _flat_cells(ci, cj, i0, j0, cols, needed):
+    """Flat grid index (M,) int64 of each point's cell; marks those cells in ``needed``."""
+    flat = np.empty(ci.shape[0], np.int64)
+    for p in range(ci.shape[0]):
+        f = (cj[p] - j0) * cols + (ci[p] - i0)
+        flat[p] = f
+        needed[f] = True
+    return flat
+
+
+@numba.njit(cache=True, nogil=True)
+def _heights_above(grid, cols, flat, tx, ty, points):
+    """z - the bilinear interpolation of the flat float32 ``grid`` at each point (M,)
+    float32, in the order of :func:`_bilinear`."""
+    h = np.empty(flat.shape[0], np.float32)
+    for p in range(flat.shape[0]):
+        f = flat[p]
+        v00, v10 = grid[f], grid[f + 1]
+        v01, v11 = grid[f + cols], grid[f + cols + 1]
+        bottom = (v10 - v00) * tx[p] + v00
+        top = (v11 - v01) * tx[p] + v01
+        h[p] = np.float32(points[p, 2]) - ((top - bottom) * ty[p] + bottom)
+    return h
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the per-point kernels, float32 and float64."""
+    for dtype in (np.float32, np.float64):
+        ci, cj, tx, ty, _, _ = _point_cells(np.zeros((1, 3), dtype), np.float32(1.0))
+        flat = _flat_cells(ci, cj, -1, -1, 3, np.zeros(9, bool))
+        _heights_above(np.zeros(9, np.float32), 3, flat, tx, ty, np.zeros((1, 3), dtype))
 
 
 def _stencils(values: np.ndarray, cols: int) -> np.ndarray:

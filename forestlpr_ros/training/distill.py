@@ -1,0 +1,306 @@
+"""Distil a yaw-averaged teacher into one forward pass.
+
+The ``cpu`` preset's polar stem cuts the disc into 12 sectors of 30 degrees: a turn by whole
+sectors shifts the tokens cyclically (invariant by construction), a turn inside a sector moves
+content across token borders and changes the descriptor (cosine ~0.5 to the unturned one).
+Averaging the descriptors of P copies turned by k / P of a sector (``model.yaw_phases`` P)
+fixes much of that and scores better held out, but costs P forward passes per submap.
+
+Here the average is taught to the network itself: the *teacher* is a checkpoint run with P
+phases (its descriptor before the whitening, computed once per cached training BEV and kept
+in ``--out``), the *student* starts as the same network with one phase and sees each BEV
+turned by a uniformly random yaw; the loss is ``1 - cos(student(turned), teacher(BEV))``.
+No labels are read: the teacher's embedding is the target, so what separates places is kept
+while the turn inside a sector is trained out. The result is unwhitened; fit its whitening
+with :mod:`forestlpr_ros.training.whitening` as for any checkpoint.
+
+    python -m forestlpr_ros.training.distill --checkpoint forestlpr_ros/weights/forestlpr_cpu.pt \\
+        --dataset results/sim_data/train/venman_s101 ... --cache-dir results/sim_data/.bev_cache \\
+        --out results/train/distill --phases 4 --steps 600 [--resume]
+
+Every ``--save-every`` steps the student (``last.pt``, a normal checkpoint) and the optimiser
+state (``state.pt``) are written atomically; ``--resume`` continues from them, drawing the
+same batches (each step's draws depend only on ``(seed, step)``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from forestlpr_ros.errors import BadCheckpoint, BadDataset, ForestLPRError
+
+TARGETS_FILE = 'targets.npy'
+TARGETS_META = 'targets.json'
+STATE_FILE = 'state.pt'
+STUDENT_FILE = 'last.pt'
+# turns of the fixed probe set: none, inside the first sector, and past it
+PROBE_DEGREES = (0.0, 7.5, 15.0, 52.5)
+
+
+def _unwhitened(model_config, phases: int):
+    return dataclasses.replace(model_config, whitening=False, yaw_phases=phases)
+
+
+def teacher_targets(
+    model, images: list[np.ndarray], channels: slice, batch_size: int = 16, progress=None
+) -> np.ndarray:
+    """(N, D) float32 unit descriptors of the cached images (a list of (N_i, S + 1, G, G)
+    arrays) by ``model`` (its own ``yaw_phases``)."""
+    from forestlpr_ros.training.trainer import _describe_array
+
+    out = []
+    for block in images:
+        out.append(_describe_array(model, block, channels, batch_size=batch_size))
+        if progress is not None:
+            progress(len(block))
+    return np.concatenate(out, axis=0)
+
+
+def _save_atomic(payload: Any, path: Path) -> None:
+    import torch
+
+    tmp = path.with_name(path.name + '.tmp')
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def learning_rate(step: int, steps: int, peak: float, warmup: int) -> float:
+    """Linear warm-up over ``warmup`` steps, then a cosine decay to zero at ``steps``."""
+    if step < warmup:
+        return peak * (step + 1) / warmup
+    progress = (step - warmup) / max(steps - warmup, 1)
+    return peak * 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
+
+
+def distill(
+    checkpoint: str | Path,
+    sequences: list,
+    out: str | Path,
+    *,
+    phases: int = 4,
+    steps: int = 600,
+    batch_size: int = 16,
+    lr: float = 5e-5,
+    warmup: int = 20,
+    weight_decay: float = 0.01,
+    save_every: int = 25,
+    probe_every: int = 50,
+    probe_count: int = 48,
+    seed: int = 0,
+    resume: bool = False,
+    log=print,
+) -> dict[str, Any]:
+    """Run the distillation (module docstring) on the cached training ``sequences``
+    (:func:`forestlpr_ros.training.data.load_cached_dataset`); returns the last step's
+    summary."""
+    if phases < 2:
+        raise BadDataset(f'a teacher needs at least 2 yaw phases, got {phases!r}')
+    if steps < 1 or batch_size < 1 or not lr > 0:
+        raise BadDataset(
+            f'need steps, batch_size >= 1 and lr > 0, got {steps}, {batch_size}, {lr}'
+        )
+    import torch
+    import torch.nn.functional as F
+
+    from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
+    from forestlpr_ros.model.network import build_model, transform_images
+    from forestlpr_ros.training.data import decode_bev
+    from forestlpr_ros.training.heldout import cache_config, checkpoint_channels
+    from forestlpr_ros.training.trainer import transfer_weights
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    loaded = load_checkpoint(checkpoint)
+    config = loaded.config
+    if config.model.stem != 'polar':
+        raise BadCheckpoint(
+            f'yaw phases need the polar stem; {checkpoint!r} has {config.model.stem!r}'
+        )
+    channels = checkpoint_channels(config, cache_config(config))
+    images = [s.slices[np.flatnonzero(s.valid)] for s in sequences]
+    labels = [f'{s.env}/{s.name}:{int(s.valid.sum())}' for s in sequences]
+    count = sum(len(block) for block in images)
+    if count < batch_size:
+        raise BadDataset(f'{count} valid submaps, fewer than a batch of {batch_size}')
+
+    meta = {'source_digest': loaded.weights_digest, 'phases': phases, 'sequences': labels}
+    targets_path, meta_path = out / TARGETS_FILE, out / TARGETS_META
+    if meta_path.exists() and json.loads(meta_path.read_text()) == meta and targets_path.exists():
+        targets = np.load(targets_path, allow_pickle=False)
+        log(f'teacher targets: {targets.shape[0]} submaps read from {targets_path}')
+    else:
+        teacher = build_model(_unwhitened(config.model, phases), config.bev.num_slices, seed=0)
+        transfer_weights(loaded.model, teacher)
+        started, done = time.monotonic(), [0]
+
+        def progress(n: int) -> None:
+            done[0] += n
+            log(f'teacher: {done[0]}/{count} submaps, {time.monotonic() - started:.0f} s')
+
+        targets = teacher_targets(teacher, images, channels, progress=progress)
+        del teacher
+        tmp = targets_path.with_name('targets.tmp.npy')
+        np.save(tmp, targets)
+        os.replace(tmp, targets_path)
+        meta_path.write_text(json.dumps(meta))
+    offsets = np.cumsum([0] + [len(block) for block in images])
+
+    def batch_images(rows: np.ndarray) -> np.ndarray:
+        block = np.searchsorted(offsets, rows, side='right') - 1
+        return np.stack(
+            [decode_bev(images[b][r - offsets[b], channels]) for b, r in zip(block, rows)]
+        )
+
+    student_config = _unwhitened(config.model, 1)
+    student = build_model(student_config, config.bev.num_slices, seed=0)
+    transfer_weights(loaded.model, student)
+    optimizer = torch.optim.AdamW(student.parameters(), lr=lr, weight_decay=weight_decay)
+    start = 0
+    state_path, student_path = out / STATE_FILE, out / STUDENT_FILE
+    if resume and state_path.exists() and student_path.exists():
+        state = torch.load(state_path, map_location='cpu', weights_only=True)
+        transfer_weights(load_checkpoint(student_path).model, student)
+        optimizer.load_state_dict(state['optimizer'])
+        start = int(state['step'])
+        log(f'resumed at step {start}')
+    save_config = dataclasses.replace(config, model=student_config)
+    metadata = {
+        'distillation': {
+            'teacher': str(checkpoint),
+            'teacher_digest': loaded.weights_digest,
+            'phases': phases,
+            'submaps': count,
+            'batch_size': batch_size,
+            'lr': lr,
+            'steps': steps,
+        }
+    }
+
+    probe_rng = np.random.default_rng([seed, 1_000_003])
+    probe_rows = probe_rng.choice(count, size=min(probe_count, count), replace=False)
+    probe_images = torch.from_numpy(batch_images(probe_rows))
+    probe_targets = torch.from_numpy(targets[probe_rows])
+
+    def probe() -> dict[str, float]:
+        student.eval()
+        with torch.inference_mode():
+            described = []
+            for degrees in PROBE_DEGREES:
+                angles = torch.full((len(probe_rows),), math.radians(degrees))
+                turned = transform_images(probe_images, angles).clamp(0.0, 1.0)
+                described.append(F.normalize(student(turned), dim=-1))
+        student.train()
+        to_target = [float((d * probe_targets).sum(-1).mean()) for d in described]
+        to_plain = [float((d * described[0]).sum(-1).mean()) for d in described[1:]]
+        return {
+            'cos_to_teacher': float(np.mean(to_target)),
+            'cos_to_unturned': float(np.mean(to_plain)),
+        }
+
+    summary: dict[str, Any] = {}
+    if start == 0:
+        summary = {'step': 0, **probe()}
+        log(json.dumps(summary))
+    student.train()
+    started = time.monotonic()
+    for step in range(start, steps):
+        rng = np.random.default_rng([seed, step])
+        rows = rng.choice(count, size=batch_size, replace=False)
+        angles = torch.from_numpy(rng.uniform(0.0, 2.0 * math.pi, batch_size).astype(np.float32))
+        turned = transform_images(torch.from_numpy(batch_images(rows)), angles).clamp(0.0, 1.0)
+        for group in optimizer.param_groups:
+            group['lr'] = learning_rate(step, steps, lr, warmup)
+        descriptors = F.normalize(student(turned), dim=-1)
+        loss = (1.0 - (descriptors * torch.from_numpy(targets[rows])).sum(-1)).mean()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(student.parameters(), 1.0)
+        optimizer.step()
+        done = step + 1
+        summary = {
+            'step': done,
+            'loss': float(loss.detach()),
+            'lr': optimizer.param_groups[0]['lr'],
+            's_per_step': (time.monotonic() - started) / (done - start),
+        }
+        if done % probe_every == 0 or done == steps:
+            summary.update(probe())
+        if done % save_every == 0 or done == steps:
+            save_checkpoint(student_path, student, save_config, {**metadata, 'step': done})
+            _save_atomic({'optimizer': optimizer.state_dict(), 'step': done}, state_path)
+        log(json.dumps(summary))
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    parser.add_argument('--checkpoint', required=True, metavar='FILE', help='the teacher')
+    parser.add_argument('--dataset', action='append', required=True, metavar='DIR')
+    parser.add_argument('--cache-dir', required=True, metavar='DIR')
+    parser.add_argument('--out', required=True, metavar='DIR')
+    parser.add_argument('--phases', type=int, default=4, help="the teacher's yaw phases")
+    parser.add_argument('--steps', type=int, default=600)
+    parser.add_argument('--batch-size', type=int, default=16)
+    parser.add_argument('--lr', type=float, default=5e-5)
+    parser.add_argument('--warmup', type=int, default=20)
+    parser.add_argument('--save-every', type=int, default=25)
+    parser.add_argument('--probe-every', type=int, default=50)
+    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--threads', type=int, default=0)
+    parser.add_argument('--resume', action='store_true')
+    args = parser.parse_args(argv)
+    if args.threads > 0:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    log_path = Path(args.out) / 'log.jsonl'
+
+    def log(line: str) -> None:
+        print(line, flush=True)
+        if line.startswith('{'):
+            with open(log_path, 'a') as handle:
+                handle.write(line + '\n')
+
+    try:
+        from forestlpr_ros.model.checkpoint import load_checkpoint
+        from forestlpr_ros.training.data import load_cached_dataset
+        from forestlpr_ros.training.heldout import cache_config
+
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        base = cache_config(load_checkpoint(args.checkpoint).config)
+        sequences = load_cached_dataset(
+            args.dataset, base, args.cache_dir, voxel_size=2.0, progress=False
+        )
+        distill(
+            args.checkpoint,
+            sequences,
+            args.out,
+            phases=args.phases,
+            steps=args.steps,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            warmup=args.warmup,
+            save_every=args.save_every,
+            probe_every=args.probe_every,
+            seed=args.seed,
+            resume=args.resume,
+            log=log,
+        )
+    except ForestLPRError as err:
+        print(f'error: {err}', file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
