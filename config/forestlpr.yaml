@@ -83,7 +83,7 @@ verification:
   rerank_cell: 1.0
   rerank_yaw_steps: 36
   rerank_max_shift: 4.0
-  rerank_min_correlation: 0.08
+  rerank_min_correlation: 0.1
   yaw_steps: 72
   icp_max_distance: 1.0
   icp_iterations: 30

@@ -405,7 +405,7 @@ class VerificationConfig:
         4.0, '[0, inf)', 'largest shift the re-ranking searches (m)'
     )
     rerank_min_correlation: float = live_setting(
-        0.08, '[0, 1]', 're-ranked candidates below this are not verified'
+        0.1, '[0, 1]', 're-ranked candidates below this are not verified'
     )
     yaw_steps: int = live_setting(72, '[4, 3600]', 'yaw hypotheses tried by the BEV correlation')
     icp_max_distance: float = live_setting(1.0, '(0, 100]', 'ICP correspondence distance (m)')
