@@ -285,5 +285,5 @@ case "$STEP" in
   whiten) whiten ;;
   distill) distill ;;
   all) data; train; evaluate; ablation ;;
-  *) echo "usage: $0 [all|data|train|evaluate|ablation|levers|worlds|campaign|whiten]" >&2; exit 2 ;;
+  *) echo "usage: $0 [all|data|train|evaluate|ablation|levers|worlds|campaign|whiten|distill]" >&2; exit 2 ;;
 esac

@@ -29,7 +29,6 @@ import argparse
 import dataclasses
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -38,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from forestlpr_ros.errors import BadCheckpoint, BadDataset, ForestLPRError
+from forestlpr_ros.io.atomic import atomic_open, atomic_write_text
 
 TARGETS_FILE = 'targets.npy'
 TARGETS_META = 'targets.json'
@@ -64,14 +64,6 @@ def teacher_targets(
         if progress is not None:
             progress(len(block))
     return np.concatenate(out, axis=0)
-
-
-def _save_atomic(payload: Any, path: Path) -> None:
-    import torch
-
-    tmp = path.with_name(path.name + '.tmp')
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
 
 
 def learning_rate(step: int, steps: int, peak: float, warmup: int) -> float:
@@ -149,10 +141,9 @@ def distill(
 
         targets = teacher_targets(teacher, images, channels, progress=progress)
         del teacher
-        tmp = targets_path.with_name('targets.tmp.npy')
-        np.save(tmp, targets)
-        os.replace(tmp, targets_path)
-        meta_path.write_text(json.dumps(meta))
+        with atomic_open(targets_path) as handle:
+            np.save(handle, targets)
+        atomic_write_text(meta_path, json.dumps(meta))
     offsets = np.cumsum([0] + [len(block) for block in images])
 
     def batch_images(rows: np.ndarray) -> np.ndarray:
@@ -237,7 +228,8 @@ def distill(
             summary.update(probe())
         if done % save_every == 0 or done == steps:
             save_checkpoint(student_path, student, save_config, {**metadata, 'step': done})
-            _save_atomic({'optimizer': optimizer.state_dict(), 'step': done}, state_path)
+            with atomic_open(state_path) as handle:
+                torch.save({'optimizer': optimizer.state_dict(), 'step': done}, handle)
         log(json.dumps(summary))
     return summary
 
