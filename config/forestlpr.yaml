@@ -58,6 +58,7 @@ model:
   gem_p: 3.0
   whitening: true
   yaw_phases: 1
+  canonical_yaw: 0
 database:
   index: flat
   hnsw_m: 32

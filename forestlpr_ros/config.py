@@ -194,7 +194,11 @@ class ModelConfig:
     form (forestlpr_ros.training.whitening). ``yaw_phases`` P > 1 (polar stem): the descriptor
     is the mean of those of the BEV turned by 0, 1/P, ..., (P-1)/P of a sector (before the
     whitening): a turn inside a sector moves content across the patch borders, and P
-    phases cost P forward passes (one batch).
+    phases cost P forward passes (one batch). ``canonical_yaw`` k > 0 (polar stem): the BEV
+    is first turned by the phase of its k-th angular harmonic of density, divided by k (at most
+    half a period of 360 / k degrees), so that two views of a place from any two headings
+    meet the sector borders alike (k must divide the number of sectors, so the turns left
+    are whole sectors, which the stem ignores).
     """
 
     WHERE: ClassVar[str] = 'model'
@@ -227,6 +231,9 @@ class ModelConfig:
     yaw_phases: int = setting(
         1, '[1, 8]', 'descriptors averaged over the BEV turned by fractions of a polar sector'
     )
+    canonical_yaw: int = setting(
+        0, '[0, 64]', 'angular harmonic whose phase turns the BEV before the polar stem (0: off)'
+    )
 
     def __post_init__(self) -> None:
         self.levels = tuple(self.levels)
@@ -247,6 +254,13 @@ class ModelConfig:
         require(
             self.yaw_phases == 1 or self.stem == 'polar',
             "model.yaw_phases > 1 needs model.stem 'polar' (its phases are of a sector)",
+        )
+        sectors = self.image_size // self.patch_size
+        require(
+            self.canonical_yaw == 0
+            or (self.stem == 'polar' and sectors % self.canonical_yaw == 0),
+            f"model.canonical_yaw must be 0 or divide the polar stem's {sectors} sectors "
+            f"(model.stem 'polar'), got {self.canonical_yaw!r}",
         )
         require(
             all(1 <= level <= self.depth for level in self.levels),

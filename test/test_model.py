@@ -354,6 +354,37 @@ def test_yaw_phases_average_the_descriptors_of_turns_inside_a_sector():
         tiny(yaw_phases=2)
 
 
+def test_canonical_yaw_turns_views_from_any_heading_to_the_same_phase():
+    """``model.canonical_yaw`` k: the BEV is turned so that its density's k-th angular
+    harmonic has phase zero; a view turned inside a sector then gives nearly the descriptor
+    of the unturned one (without it, another descriptor altogether)."""
+    import math
+
+    from forestlpr_ros.model.network import canonical_angles, transform_images
+
+    slices = F.avg_pool2d(bev_batch(4, 5, 32), 3, 1, 1) * 5.0  # blobs, not single cells
+    angles = canonical_angles(slices, 4)
+    assert angles.abs().max() <= math.pi / 4 + 1e-6
+    residual = canonical_angles(transform_images(slices, angles), 4)
+    assert residual.abs().max() < math.radians(3.0)
+    turned = transform_images(slices, torch.full((4,), math.radians(30.0))).clamp(0.0, 1.0)
+    cosines = {}
+    for order in (0, 4):  # tiny: 4 sectors of 90 degrees, a turn of a third of one
+        model = build_model(
+            tiny('single', stem='polar', pooling='rings', canonical_yaw=order), 5, seed=0
+        )
+        model.eval()
+        with torch.no_grad():
+            model.azimuth_bias.azimuth.normal_(0.0, 1.0)
+            model.ring_projection.weight.normal_(0.0, 1.0)
+            cosines[order] = (model(slices) * model(turned)).sum(-1)
+    assert cosines[4].min() > 0.9 and cosines[0].max() < 0.9
+    with pytest.raises(BadConfig, match='canonical_yaw'):
+        tiny('single', stem='polar', canonical_yaw=3)
+    with pytest.raises(BadConfig, match='canonical_yaw'):
+        tiny('single', canonical_yaw=4)
+
+
 def test_polar_image_rows_are_rings_and_a_turn_shifts_its_columns():
     from forestlpr_ros.model.network import PolarStem
 

@@ -987,6 +987,41 @@ def test_distillation_targets_are_the_teachers_phase_average(tmp_path, sequences
     assert student.metadata['distillation']['phases'] == 3
 
 
+def test_distillation_teacher_averages_over_shifts(tmp_path, sequences) -> None:
+    """With ``shift_m`` (and one phase) the target is the normalised mean of the teacher's
+    unit descriptors of the BEV and of its four copies moved by +-shift_m along x and y."""
+    import torch.nn.functional as F
+
+    from forestlpr_ros.model.checkpoint import load_checkpoint
+    from forestlpr_ros.model.network import transform_images
+    from forestlpr_ros.training.data import decode_bev
+    from forestlpr_ros.training.distill import TARGETS_FILE, distill, shift_offsets
+
+    teacher_path = _polar_teacher(tmp_path)
+    out = tmp_path / 'shifted'
+    summary = distill(
+        teacher_path, sequences[:1], out, phases=1, shift_m=2.0, steps=2, batch_size=4,
+        save_every=2, probe_every=2, probe_count=4, log=lambda line: None,
+    )  # fmt: skip
+    assert -1.0 <= summary['cos_shifted_to_unshifted'] <= 1.0
+    teacher = load_checkpoint(teacher_path)
+    size = teacher.config.bev.size
+    offsets = shift_offsets(2.0, size)
+    assert offsets[1] == (2.0 / (size / 2.0), 0.0) and len(offsets) == 5
+    images = torch.from_numpy(decode_bev(sequences[0].slices[:3, 0:5]))
+    teacher.model.eval()
+    with torch.no_grad():
+        total = 0.0
+        for dx, dy in offsets:
+            moved = transform_images(images, torch.zeros(3), torch.tensor([[dx, dy]] * 3))
+            total = total + F.normalize(teacher.model(moved.clamp(0.0, 1.0)), dim=-1)
+        expected = F.normalize(total, dim=-1).numpy()
+        plain = F.normalize(teacher.model(images), dim=-1).numpy()
+    targets = np.load(out / TARGETS_FILE)
+    np.testing.assert_allclose(targets[:3], expected, atol=1e-5)
+    assert np.abs(targets[:3] - plain).max() > 1e-3  # the shifts do change it
+
+
 def test_distillation_resumes_exactly_and_refuses_bad_arguments(tmp_path, sequences) -> None:
     from forestlpr_ros.model.checkpoint import load_checkpoint
     from forestlpr_ros.training.distill import STUDENT_FILE, distill
@@ -1000,8 +1035,10 @@ def test_distillation_resumes_exactly_and_refuses_bad_arguments(tmp_path, sequen
     whole = load_checkpoint(tmp_path / 'whole' / STUDENT_FILE)
     parts = load_checkpoint(tmp_path / 'parts' / STUDENT_FILE)
     assert whole.weights_digest == parts.weights_digest
-    with pytest.raises(BadDataset, match='at least 2 yaw phases'):
+    with pytest.raises(BadDataset, match='at least 2 yaw phases or a shift'):
         distill(teacher_path, sequences, tmp_path / 'x', phases=1, **quiet)
+    with pytest.raises(BadDataset, match='student_shift_m'):
+        distill(teacher_path, sequences, tmp_path / 'x', shift_m=1.0, student_shift_m=-1.0)
     with pytest.raises(BadDataset, match='fewer than a batch'):
         distill(teacher_path, sequences[:1], tmp_path / 'x', batch_size=100, **quiet)
     from forestlpr_ros.model.checkpoint import save_checkpoint

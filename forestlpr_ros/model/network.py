@@ -227,6 +227,35 @@ def polar_sampling_grid(size: int, supersample: int, device: torch.device) -> to
 
 
 @functools.lru_cache(maxsize=8)
+def harmonic_weights(
+    size: int, order: int, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(size, size)`` cos and sin of ``order`` x the bearing of every cell of a BEV grid
+    (x right, y down, as :func:`transform_images`), zero outside the inscribed disc (what the
+    polar stem reads) and within 4 cells of the centre (the sensor's own blind spot, where a
+    cell spans all bearings). Made once per device, as above."""
+    with torch.inference_mode(False):
+        centre = torch.arange(size, dtype=torch.float64) - (size - 1) / 2.0
+        y, x = torch.meshgrid(centre, centre, indexing='ij')
+        bearing, radius = torch.atan2(y, x), torch.hypot(x, y)
+        inside = ((radius >= 4.0) & (radius <= size / 2.0)).double()
+        cos, sin = inside * torch.cos(order * bearing), inside * torch.sin(order * bearing)
+        return cos.float().to(device), sin.float().to(device)
+
+
+def canonical_angles(slices: torch.Tensor, order: int) -> torch.Tensor:
+    """``(B, S, G, G)`` -> ``(B,)`` the turn (rad, within +-pi / order) that brings the phase
+    of the slices' summed density's ``order``-th angular harmonic to zero under
+    :func:`transform_images`. A turned view gives its own turn back plus the same canonical
+    angle, up to a multiple of ``2 pi / order``."""
+    cos, sin = harmonic_weights(slices.shape[-1], order, slices.device)
+    density = slices.float().sum(dim=1)
+    real = (density * cos).sum(dim=(-1, -2))
+    imaginary = (density * sin).sum(dim=(-1, -2))
+    return torch.atan2(imaginary, real) / order
+
+
+@functools.lru_cache(maxsize=8)
 def circular_token_indices(
     rings: int, sectors: int, device: torch.device
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -479,6 +508,9 @@ class ForestLPR(nn.Module):
 
     def forward(self, slices: torch.Tensor) -> torch.Tensor:
         self._check_input(slices)
+        if self.config.canonical_yaw:
+            angles = canonical_angles(slices, self.config.canonical_yaw).to(slices.dtype)
+            slices = transform_images(slices, angles).clamp(0.0, 1.0)
         phases = self.config.yaw_phases
         if phases > 1:
             slices = self.turned_phases(slices)

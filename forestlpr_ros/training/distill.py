@@ -11,12 +11,19 @@ phases (its descriptor before the whitening, computed once per cached training B
 in ``--out``), the *student* starts as the same network with one phase and sees each BEV
 turned by a uniformly random yaw; the loss is ``1 - cos(student(turned), teacher(BEV))``.
 No labels are read: the teacher's embedding is the target, so what separates places is kept
-while the turn inside a sector is trained out. The result is unwhitened; fit its whitening
+while the turn inside a sector is trained out.
+
+With ``--shift-m S`` the teacher also averages over translations: its descriptor is the mean
+of the BEV's and of four copies shifted by ``S`` metres along +-x and +-y (5 P passes per
+BEV), and the student's input is moved by up to ``--student-shift-m`` metres (default ``S``)
+in a random direction besides its turn. Revisits lie up to 3 m apart, and the polar stem's
+inner rings change with every metre the sensor moves; the average teaches the one pass what
+stays the same within that range. The result is unwhitened; fit its whitening
 with :mod:`forestlpr_ros.training.whitening` as for any checkpoint.
 
     python -m forestlpr_ros.training.distill --checkpoint forestlpr_ros/weights/forestlpr_cpu.pt \\
         --dataset results/sim_data/train/venman_s101 ... --cache-dir results/sim_data/.bev_cache \\
-        --out results/train/distill --phases 4 --steps 600 [--resume]
+        --out results/train/distill --phases 4 --steps 600 [--shift-m 1.0] [--resume]
 
 Every ``--save-every`` steps the student (``last.pt``, a normal checkpoint) and the optimiser
 state (``state.pt``) are written atomically; ``--resume`` continues from them, drawing the
@@ -51,11 +58,49 @@ def _unwhitened(model_config, phases: int):
     return dataclasses.replace(model_config, whitening=False, yaw_phases=phases)
 
 
+def shift_offsets(shift_m: float, bev_size_m: float) -> list[tuple[float, float]]:
+    """The teacher's translations in ``transform_images`` units (half the BEV's width): none,
+    then +-``shift_m`` along x and y (only the first when ``shift_m`` is 0)."""
+    if shift_m <= 0:
+        return [(0.0, 0.0)]
+    d = shift_m / (bev_size_m / 2.0)
+    return [(0.0, 0.0), (d, 0.0), (-d, 0.0), (0.0, d), (0.0, -d)]
+
+
+def shift_averaged(model, offsets: list[tuple[float, float]]):
+    """``model`` wrapped to return the normalised mean of its unit descriptors over the BEVs
+    moved by each of ``offsets`` (the model itself when there is only the zero offset)."""
+    if len(offsets) == 1 and offsets[0] == (0.0, 0.0):
+        return model
+    import torch
+    import torch.nn.functional as F
+
+    from forestlpr_ros.model.network import transform_images
+
+    class ShiftAveraged(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.model = model
+
+        def forward(self, slices: torch.Tensor) -> torch.Tensor:
+            total = 0.0
+            for dx, dy in offsets:
+                moved = slices
+                if (dx, dy) != (0.0, 0.0):
+                    shift = torch.tensor([[dx, dy]], dtype=slices.dtype).expand(len(slices), 2)
+                    angles = torch.zeros(len(slices), dtype=slices.dtype)
+                    moved = transform_images(slices, angles, shift).clamp(0.0, 1.0)
+                total = total + F.normalize(self.model(moved).float(), dim=-1)
+            return F.normalize(total, dim=-1)
+
+    return ShiftAveraged()
+
+
 def teacher_targets(
     model, images: list[np.ndarray], channels: slice, batch_size: int = 16, progress=None
 ) -> np.ndarray:
     """(N, D) float32 unit descriptors of the cached images (a list of (N_i, S + 1, G, G)
-    arrays) by ``model`` (its own ``yaw_phases``)."""
+    arrays) by ``model`` (its own ``yaw_phases``; see :func:`shift_averaged`)."""
     from forestlpr_ros.training.trainer import _describe_array
 
     out = []
@@ -80,6 +125,8 @@ def distill(
     out: str | Path,
     *,
     phases: int = 4,
+    shift_m: float = 0.0,
+    student_shift_m: float | None = None,
     steps: int = 600,
     batch_size: int = 16,
     lr: float = 5e-5,
@@ -95,8 +142,15 @@ def distill(
     """Run the distillation (module docstring) on the cached training ``sequences``
     (:func:`forestlpr_ros.training.data.load_cached_dataset`); returns the last step's
     summary."""
-    if phases < 2:
-        raise BadDataset(f'a teacher needs at least 2 yaw phases, got {phases!r}')
+    if phases < 1 or shift_m < 0 or (phases == 1 and shift_m == 0):
+        raise BadDataset(
+            f'a teacher averages over at least 2 yaw phases or a shift > 0 m, got phases '
+            f'{phases!r} and shift_m {shift_m!r}'
+        )
+    if student_shift_m is None:
+        student_shift_m = shift_m
+    if student_shift_m < 0:
+        raise BadDataset(f'student_shift_m must be >= 0, got {student_shift_m!r}')
     if steps < 1 or batch_size < 1 or not lr > 0:
         raise BadDataset(
             f'need steps, batch_size >= 1 and lr > 0, got {steps}, {batch_size}, {lr}'
@@ -126,6 +180,9 @@ def distill(
         raise BadDataset(f'{count} valid submaps, fewer than a batch of {batch_size}')
 
     meta = {'source_digest': loaded.weights_digest, 'phases': phases, 'sequences': labels}
+    if shift_m > 0:
+        meta['shift_m'] = shift_m
+    offsets = shift_offsets(shift_m, config.bev.size)
     targets_path, meta_path = out / TARGETS_FILE, out / TARGETS_META
     if meta_path.exists() and json.loads(meta_path.read_text()) == meta and targets_path.exists():
         targets = np.load(targets_path, allow_pickle=False)
@@ -139,17 +196,19 @@ def distill(
             done[0] += n
             log(f'teacher: {done[0]}/{count} submaps, {time.monotonic() - started:.0f} s')
 
-        targets = teacher_targets(teacher, images, channels, progress=progress)
+        targets = teacher_targets(
+            shift_averaged(teacher, offsets), images, channels, progress=progress
+        )
         del teacher
         with atomic_open(targets_path) as handle:
             np.save(handle, targets)
         atomic_write_text(meta_path, json.dumps(meta))
-    offsets = np.cumsum([0] + [len(block) for block in images])
+    starts = np.cumsum([0] + [len(block) for block in images])
 
     def batch_images(rows: np.ndarray) -> np.ndarray:
-        block = np.searchsorted(offsets, rows, side='right') - 1
+        block = np.searchsorted(starts, rows, side='right') - 1
         return np.stack(
-            [decode_bev(images[b][r - offsets[b], channels]) for b, r in zip(block, rows)]
+            [decode_bev(images[b][r - starts[b], channels]) for b, r in zip(block, rows)]
         )
 
     student_config = _unwhitened(config.model, 1)
@@ -170,6 +229,8 @@ def distill(
             'teacher': str(checkpoint),
             'teacher_digest': loaded.weights_digest,
             'phases': phases,
+            'shift_m': shift_m,
+            'student_shift_m': student_shift_m,
             'submaps': count,
             'batch_size': batch_size,
             'lr': lr,
@@ -190,13 +251,22 @@ def distill(
                 angles = torch.full((len(probe_rows),), math.radians(degrees))
                 turned = transform_images(probe_images, angles).clamp(0.0, 1.0)
                 described.append(F.normalize(student(turned), dim=-1))
+            if student_shift_m > 0:
+                moved = torch.zeros(len(probe_rows), 2)
+                moved[:, 0] = student_shift_m / (config.bev.size / 2.0)
+                zero = torch.zeros(len(probe_rows))
+                shifted = transform_images(probe_images, zero, moved).clamp(0.0, 1.0)
+                shifted = F.normalize(student(shifted), dim=-1)
         student.train()
         to_target = [float((d * probe_targets).sum(-1).mean()) for d in described]
         to_plain = [float((d * described[0]).sum(-1).mean()) for d in described[1:]]
-        return {
+        out = {
             'cos_to_teacher': float(np.mean(to_target)),
             'cos_to_unturned': float(np.mean(to_plain)),
         }
+        if student_shift_m > 0:
+            out['cos_shifted_to_unshifted'] = float((shifted * described[0]).sum(-1).mean())
+        return out
 
     summary: dict[str, Any] = {}
     if start == 0:
@@ -208,7 +278,14 @@ def distill(
         rng = np.random.default_rng([seed, step])
         rows = rng.choice(count, size=batch_size, replace=False)
         angles = torch.from_numpy(rng.uniform(0.0, 2.0 * math.pi, batch_size).astype(np.float32))
-        turned = transform_images(torch.from_numpy(batch_images(rows)), angles).clamp(0.0, 1.0)
+        moves = None
+        if student_shift_m > 0:
+            radius = student_shift_m * np.sqrt(rng.random(batch_size)) / (config.bev.size / 2.0)
+            heading = rng.uniform(0.0, 2.0 * math.pi, batch_size)
+            moves = np.stack([radius * np.cos(heading), radius * np.sin(heading)], 1)
+            moves = torch.from_numpy(moves.astype(np.float32))
+        images_in = torch.from_numpy(batch_images(rows))
+        turned = transform_images(images_in, angles, moves).clamp(0.0, 1.0)
         for group in optimizer.param_groups:
             group['lr'] = learning_rate(step, steps, lr, warmup)
         descriptors = F.normalize(student(turned), dim=-1)
@@ -241,6 +318,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--cache-dir', required=True, metavar='DIR')
     parser.add_argument('--out', required=True, metavar='DIR')
     parser.add_argument('--phases', type=int, default=4, help="the teacher's yaw phases")
+    parser.add_argument(
+        '--shift-m', type=float, default=0.0, help="the teacher's shifts (m; 0: none)"
+    )
+    parser.add_argument(
+        '--student-shift-m',
+        type=float,
+        default=None,
+        help="the student's random shifts, up to (m; default --shift-m)",
+    )
     parser.add_argument('--steps', type=int, default=600)
     parser.add_argument('--batch-size', type=int, default=16)
     parser.add_argument('--lr', type=float, default=5e-5)
@@ -278,6 +364,8 @@ def main(argv: list[str] | None = None) -> int:
             sequences,
             args.out,
             phases=args.phases,
+            shift_m=args.shift_m,
+            student_shift_m=args.student_shift_m,
             steps=args.steps,
             batch_size=args.batch_size,
             lr=args.lr,
