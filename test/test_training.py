@@ -1000,10 +1000,13 @@ def test_distillation_teacher_averages_over_shifts(tmp_path, sequences) -> None:
     teacher_path = _polar_teacher(tmp_path)
     out = tmp_path / 'shifted'
     summary = distill(
-        teacher_path, sequences[:1], out, phases=1, shift_m=2.0, steps=2, batch_size=4,
-        save_every=2, probe_every=2, probe_count=4, log=lambda line: None,
+        teacher_path, sequences[:1], out, phases=1, shift_m=2.0, canonical_yaw=4, steps=2,
+        batch_size=4, save_every=2, probe_every=2, probe_count=4, log=lambda line: None,
     )  # fmt: skip
     assert -1.0 <= summary['cos_shifted_to_unshifted'] <= 1.0
+    student = load_checkpoint(out / 'last.pt')
+    assert student.config.model.canonical_yaw == 4
+    assert student.metadata['distillation']['shift_m'] == 2.0
     teacher = load_checkpoint(teacher_path)
     size = teacher.config.bev.size
     offsets = shift_offsets(2.0, size)

@@ -11,15 +11,16 @@ phases (its descriptor before the whitening, computed once per cached training B
 in ``--out``), the *student* starts as the same network with one phase and sees each BEV
 turned by a uniformly random yaw; the loss is ``1 - cos(student(turned), teacher(BEV))``.
 No labels are read: the teacher's embedding is the target, so what separates places is kept
-while the turn inside a sector is trained out.
+while the turn inside a sector is trained out. The result is unwhitened; fit its whitening
+with :mod:`forestlpr_ros.training.whitening` as for any checkpoint.
 
 With ``--shift-m S`` the teacher also averages over translations: its descriptor is the mean
 of the BEV's and of four copies shifted by ``S`` metres along +-x and +-y (5 P passes per
 BEV), and the student's input is moved by up to ``--student-shift-m`` metres (default ``S``)
 in a random direction besides its turn. Revisits lie up to 3 m apart, and the polar stem's
 inner rings change with every metre the sensor moves; the average teaches the one pass what
-stays the same within that range. The result is unwhitened; fit its whitening
-with :mod:`forestlpr_ros.training.whitening` as for any checkpoint.
+stays the same within that range. ``--canonical-yaw K`` gives the student
+``model.canonical_yaw`` K (its input turned to a canonical phase first).
 
     python -m forestlpr_ros.training.distill --checkpoint forestlpr_ros/weights/forestlpr_cpu.pt \\
         --dataset results/sim_data/train/venman_s101 ... --cache-dir results/sim_data/.bev_cache \\
@@ -127,6 +128,7 @@ def distill(
     phases: int = 4,
     shift_m: float = 0.0,
     student_shift_m: float | None = None,
+    canonical_yaw: int | None = None,
     steps: int = 600,
     batch_size: int = 16,
     lr: float = 5e-5,
@@ -212,6 +214,8 @@ def distill(
         )
 
     student_config = _unwhitened(config.model, 1)
+    if canonical_yaw is not None:
+        student_config = dataclasses.replace(student_config, canonical_yaw=canonical_yaw)
     student = build_model(student_config, config.bev.num_slices, seed=0)
     transfer_weights(loaded.model, student)
     optimizer = torch.optim.AdamW(student.parameters(), lr=lr, weight_decay=weight_decay)
@@ -231,6 +235,7 @@ def distill(
             'phases': phases,
             'shift_m': shift_m,
             'student_shift_m': student_shift_m,
+            'canonical_yaw': student_config.canonical_yaw,
             'submaps': count,
             'batch_size': batch_size,
             'lr': lr,
@@ -327,6 +332,13 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="the student's random shifts, up to (m; default --shift-m)",
     )
+    parser.add_argument(
+        '--canonical-yaw',
+        type=int,
+        default=None,
+        metavar='K',
+        help="the student's model.canonical_yaw (default: the teacher's)",
+    )
     parser.add_argument('--steps', type=int, default=600)
     parser.add_argument('--batch-size', type=int, default=16)
     parser.add_argument('--lr', type=float, default=5e-5)
@@ -366,6 +378,7 @@ def main(argv: list[str] | None = None) -> int:
             phases=args.phases,
             shift_m=args.shift_m,
             student_shift_m=args.student_shift_m,
+            canonical_yaw=args.canonical_yaw,
             steps=args.steps,
             batch_size=args.batch_size,
             lr=args.lr,
