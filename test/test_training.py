@@ -1025,6 +1025,42 @@ def test_distillation_teacher_averages_over_shifts(tmp_path, sequences) -> None:
     assert np.abs(targets[:3] - plain).max() > 1e-3  # the shifts do change it
 
 
+def test_distillation_in_the_whitened_space_keeps_the_whitening(tmp_path, sequences) -> None:
+    """``whitened``: the targets are the checkpoint's own whitened descriptors (averaged over
+    the shifts), the student keeps the same fixed whitening; refused without one."""
+    from dataclasses import replace
+
+    from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
+    from forestlpr_ros.model.network import build_model
+    from forestlpr_ros.training.distill import TARGETS_FILE, distill, shift_averaged, shift_offsets
+    from forestlpr_ros.training.trainer import _describe_array
+
+    model_config = replace(TINY_MODEL, stem='polar', pooling='rings', whitening=True)
+    config = ForestLPRConfig(model=model_config)
+    model = build_model(model_config, 5, seed=3)
+    with torch.no_grad():
+        model.azimuth_bias.azimuth.normal_(0.0, 0.5)
+        model.whitening_mean.normal_(0.0, 0.1)
+        model.whitening_matrix.add_(0.3 * torch.randn(16, 16))
+    path = tmp_path / 'whitened.pt'
+    save_checkpoint(path, model, config)
+    out = tmp_path / 'distill'
+    distill(
+        path, sequences[:1], out, phases=1, shift_m=1.5, whitened=True, steps=1, batch_size=4,
+        save_every=1, probe_every=1, probe_count=4, log=lambda line: None,
+    )  # fmt: skip
+    teacher = load_checkpoint(path).model
+    averaged = shift_averaged(teacher, shift_offsets(1.5, config.bev.size))
+    expected = _describe_array(averaged, sequences[0].slices[:4], slice(0, 5))
+    np.testing.assert_allclose(np.load(out / TARGETS_FILE)[:4], expected, atol=1e-5)
+    student = load_checkpoint(out / 'last.pt')
+    assert student.config.model.whitening and student.metadata['distillation']['whitened']
+    torch.testing.assert_close(student.model.whitening_matrix, teacher.whitening_matrix)
+    plain = _polar_teacher(tmp_path)
+    with pytest.raises(BadCheckpoint, match='no whitening'):
+        distill(plain, sequences[:1], tmp_path / 'x', shift_m=1.0, whitened=True)
+
+
 def test_distillation_resumes_exactly_and_refuses_bad_arguments(tmp_path, sequences) -> None:
     from forestlpr_ros.model.checkpoint import load_checkpoint
     from forestlpr_ros.training.distill import STUDENT_FILE, distill

@@ -20,7 +20,12 @@ BEV), and the student's input is moved by up to ``--student-shift-m`` metres (de
 in a random direction besides its turn. Revisits lie up to 3 m apart, and the polar stem's
 inner rings change with every metre the sensor moves; the average teaches the one pass what
 stays the same within that range. ``--canonical-yaw K`` gives the student
-``model.canonical_yaw`` K (its input turned to a canonical phase first).
+``model.canonical_yaw`` K (its input turned to a canonical phase first). ``--whitened``
+distils in the checkpoint's whitened space instead: the teacher averages its whitened
+descriptors (over the shifts; its phases are averaged before the whitening, as always) and
+the student keeps the same fixed whitening, so it is ready to use without a refit. The
+whitening stretches the directions that vary least between revisits, which are also those a
+small shift moves; an average taken before it loses most of its benefit after a refit.
 
     python -m forestlpr_ros.training.distill --checkpoint forestlpr_ros/weights/forestlpr_cpu.pt \\
         --dataset results/sim_data/train/venman_s101 ... --cache-dir results/sim_data/.bev_cache \\
@@ -55,8 +60,12 @@ STUDENT_FILE = 'last.pt'
 PROBE_DEGREES = (0.0, 7.5, 15.0, 52.5)
 
 
-def _unwhitened(model_config, phases: int):
-    return dataclasses.replace(model_config, whitening=False, yaw_phases=phases)
+def _networks(model_config, phases: int, whitened: bool):
+    """The teacher's and the student's model configurations: P phases and one, both without
+    the whitening, or both with the checkpoint's (``whitened``)."""
+    keep = model_config.whitening and whitened
+    teacher = dataclasses.replace(model_config, whitening=keep, yaw_phases=phases)
+    return teacher, dataclasses.replace(teacher, yaw_phases=1)
 
 
 def shift_offsets(shift_m: float, bev_size_m: float) -> list[tuple[float, float]]:
@@ -129,6 +138,7 @@ def distill(
     shift_m: float = 0.0,
     student_shift_m: float | None = None,
     canonical_yaw: int | None = None,
+    whitened: bool = False,
     steps: int = 600,
     batch_size: int = 16,
     lr: float = 5e-5,
@@ -170,6 +180,8 @@ def distill(
     out.mkdir(parents=True, exist_ok=True)
     loaded = load_checkpoint(checkpoint)
     config = loaded.config
+    if whitened and not config.model.whitening:
+        raise BadCheckpoint(f'{checkpoint!r} has no whitening to distil in')
     if config.model.stem != 'polar':
         raise BadCheckpoint(
             f'yaw phases need the polar stem; {checkpoint!r} has {config.model.stem!r}'
@@ -184,13 +196,16 @@ def distill(
     meta = {'source_digest': loaded.weights_digest, 'phases': phases, 'sequences': labels}
     if shift_m > 0:
         meta['shift_m'] = shift_m
+    if whitened:
+        meta['whitened'] = True
+    teacher_config, student_config = _networks(config.model, phases, whitened)
     offsets = shift_offsets(shift_m, config.bev.size)
     targets_path, meta_path = out / TARGETS_FILE, out / TARGETS_META
     if meta_path.exists() and json.loads(meta_path.read_text()) == meta and targets_path.exists():
         targets = np.load(targets_path, allow_pickle=False)
         log(f'teacher targets: {targets.shape[0]} submaps read from {targets_path}')
     else:
-        teacher = build_model(_unwhitened(config.model, phases), config.bev.num_slices, seed=0)
+        teacher = build_model(teacher_config, config.bev.num_slices, seed=0)
         transfer_weights(loaded.model, teacher)
         started, done = time.monotonic(), [0]
 
@@ -213,7 +228,6 @@ def distill(
             [decode_bev(images[b][r - starts[b], channels]) for b, r in zip(block, rows)]
         )
 
-    student_config = _unwhitened(config.model, 1)
     if canonical_yaw is not None:
         student_config = dataclasses.replace(student_config, canonical_yaw=canonical_yaw)
     student = build_model(student_config, config.bev.num_slices, seed=0)
@@ -236,6 +250,7 @@ def distill(
             'shift_m': shift_m,
             'student_shift_m': student_shift_m,
             'canonical_yaw': student_config.canonical_yaw,
+            'whitened': whitened,
             'submaps': count,
             'batch_size': batch_size,
             'lr': lr,
@@ -339,6 +354,12 @@ def main(argv: list[str] | None = None) -> int:
         metavar='K',
         help="the student's model.canonical_yaw (default: the teacher's)",
     )
+    parser.add_argument(
+        '--whitened',
+        action='store_true',
+        help="distil in the checkpoint's whitened space: teacher and student keep its "
+        'whitening (no refit after)',
+    )
     parser.add_argument('--steps', type=int, default=600)
     parser.add_argument('--batch-size', type=int, default=16)
     parser.add_argument('--lr', type=float, default=5e-5)
@@ -379,6 +400,7 @@ def main(argv: list[str] | None = None) -> int:
             shift_m=args.shift_m,
             student_shift_m=args.student_shift_m,
             canonical_yaw=args.canonical_yaw,
+            whitened=args.whitened,
             steps=args.steps,
             batch_size=args.batch_size,
             lr=args.lr,
