@@ -1087,3 +1087,21 @@ def test_distillation_resumes_exactly_and_refuses_bad_arguments(tmp_path, sequen
     save_checkpoint(patch, build_model(TINY_MODEL, 5, seed=0), ForestLPRConfig(model=TINY_MODEL))
     with pytest.raises(BadCheckpoint, match='polar stem'):
         distill(patch, sequences, tmp_path / 'x', **quiet)
+
+
+def test_canonical_yaw_is_turned_on_without_touching_the_weights(tmp_path, sequences) -> None:
+    from forestlpr_ros.model.checkpoint import load_checkpoint
+    from forestlpr_ros.training.canonical import main, with_canonical_yaw
+
+    teacher_path = _polar_teacher(tmp_path)
+    before = load_checkpoint(teacher_path)
+    out = tmp_path / 'canonical.pt'
+    assert with_canonical_yaw(teacher_path, 4, out) == before.weights_digest
+    after = load_checkpoint(out)
+    assert after.config.model.canonical_yaw == 4
+    assert after.metadata['canonical_yaw']['source_digest'] == before.weights_digest
+    images = torch.from_numpy(np.asarray(sequences[0].slices[:3, 0:5], np.float32) / 255.0)
+    with torch.no_grad():
+        assert (after.model.eval()(images) - before.model.eval()(images)).abs().max() > 1e-6
+    assert main(['--checkpoint', str(teacher_path), '--order', '3', '--out', str(out)]) == 2
+    assert load_checkpoint(out).config.model.canonical_yaw == 4  # the refused one wrote nothing

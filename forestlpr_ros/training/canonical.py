@@ -1,0 +1,58 @@
+"""Turn on ``model.canonical_yaw`` for a trained checkpoint; its weights stay as they are.
+
+A network trained on randomly turned BEVs (the distillation's student) handles any turn, so
+turning every input to the canonical phase of its density's K-th angular harmonic before the
+polar stem (``model.canonical_yaw`` K) needs no retraining: two views of a place from any
+headings then meet the 30-degree sectors alike instead of at random offsets. The metadata
+keeps everything it had and adds the order and the source's digest.
+
+    python -m forestlpr_ros.training.canonical --checkpoint results/train/x_w.pt --order 12 \\
+        --out results/train/x_c.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+from forestlpr_ros.errors import ForestLPRError
+
+
+def with_canonical_yaw(checkpoint: str | Path, order: int, out: str | Path) -> str:
+    """Save ``checkpoint``'s weights under ``model.canonical_yaw`` = ``order`` to ``out``
+    (0 turns it off); returns the weights' digest (unchanged: only the configuration moves)."""
+    from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
+    from forestlpr_ros.model.network import build_model
+    from forestlpr_ros.training.trainer import transfer_weights
+
+    loaded = load_checkpoint(checkpoint)
+    model_config = dataclasses.replace(loaded.config.model, canonical_yaw=order)
+    model = build_model(model_config, loaded.config.bev.num_slices, seed=0)
+    left = transfer_weights(loaded.model, model)
+    if left:
+        raise ForestLPRError(f'weights left unset: {left!r}')
+    metadata = dict(loaded.metadata)
+    metadata['canonical_yaw'] = {'order': order, 'source_digest': loaded.weights_digest}
+    config = dataclasses.replace(loaded.config, model=model_config)
+    return save_checkpoint(out, model, config, metadata)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    parser.add_argument('--checkpoint', required=True, metavar='FILE')
+    parser.add_argument('--order', type=int, default=12, help='the harmonic K (0: off)')
+    parser.add_argument('--out', required=True, metavar='FILE')
+    args = parser.parse_args(argv)
+    try:
+        digest = with_canonical_yaw(args.checkpoint, args.order, args.out)
+    except ForestLPRError as err:
+        print(f'error: {err}', file=sys.stderr)
+        return 2
+    print(f'{args.out}: model.canonical_yaw {args.order}, weights {digest}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
