@@ -12,8 +12,7 @@
 #   scripts/train_default.sh worlds     # simulate the campaign's 32+ worlds in the background
 #   scripts/train_default.sh campaign   # the campaign recipe on every finished world (--resume)
 #   scripts/train_default.sh whiten     # fit the campaign checkpoint's descriptor whitening
-#   scripts/train_default.sh distill    # teach one pass the yaw-averaged descriptor, whiten it,
-#                                       # turn on its canonical yaw
+#   scripts/train_default.sh distill    # teach one pass the yaw-averaged descriptor, whiten it
 #
 # Sized for a 2-core CPU. Measured 2026-12-15 (the ablation run, same recipe, beside an
 # evaluation): simulating the train, validation and evaluation worlds 7 min (two processes),
@@ -207,16 +206,16 @@ whiten() {
 # the teacher (DISTILL_TEACHER, default the shipped weights) run with DISTILL_PHASES turns
 # inside a polar sector gives each cached BEV of the campaign's first 16 worlds its target;
 # the student, the same network with one phase, learns it from randomly turned copies; then
-# its whitening is fitted on the same worlds: $RUNS/distill/whitened.pt; then the same weights
-# with model.canonical_yaw DISTILL_CANONICAL (0: none): $RUNS/distill/canonical.pt. The shipped
-# weights: two rounds (the second with DISTILL_TEACHER=<the first's whitened.pt>), then the
-# canonical yaw 12 on the second's whitened.pt.
+# its whitening is fitted on the same worlds: $RUNS/distill/whitened.pt; with
+# DISTILL_CANONICAL K > 0 (default 0: the shipped weights have none), also the same weights
+# with model.canonical_yaw K: $RUNS/distill/canonical.pt. The shipped weights: two rounds, the
+# second with DISTILL_TEACHER=<the first's whitened.pt>.
 DISTILL_TEACHER=${DISTILL_TEACHER:-forestlpr_ros/weights/forestlpr_cpu.pt}
 DISTILL_SEEDS=${DISTILL_SEEDS:-"101 102 103 104"}
 DISTILL_PHASES=${DISTILL_PHASES:-4}
 DISTILL_STEPS=${DISTILL_STEPS:-500}
 DISTILL_OUT=${DISTILL_OUT:-$RUNS/distill}
-DISTILL_CANONICAL=${DISTILL_CANONICAL:-12}
+DISTILL_CANONICAL=${DISTILL_CANONICAL:-0}
 
 distill() {
   local worlds=()
