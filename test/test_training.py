@@ -936,6 +936,30 @@ def test_whitening_turned_pairs_describe_the_turned_images():
         whitened_checkpoint('missing.pt', [], '', 'out.pt', yaw_weight=0.0)
 
 
+def test_whitening_shifted_pairs_describe_the_moved_images():
+    """``--shift-pairs``' copies: the images moved by whole cells give the descriptors of the
+    images rolled by those cells (zeros coming in); a shift that is not positive is refused."""
+    from forestlpr_ros.model.network import build_model
+    from forestlpr_ros.training.trainer import _describe_array
+    from forestlpr_ros.training.whitening import describe_turned, whitened_checkpoint
+
+    model = build_model(TINY_MODEL, 3, seed=0).eval()
+    grid = TINY_MODEL.image_size
+    rng = np.random.default_rng(0)
+    images = (rng.random((3, 4, grid, grid)) < 0.2).astype(np.float32)
+    channels = slice(0, 3)
+    cell = 2.0 / grid  # one cell in half image widths
+    moved = describe_turned(
+        model, images, channels, np.zeros(3), shifts=np.tile([[2 * cell, 0.0]], (3, 1))
+    )
+    rolled = np.zeros_like(images)
+    rolled[..., :-2] = images[..., 2:]  # the content moves towards -x by two cells
+    np.testing.assert_allclose(moved, _describe_array(model, rolled, channels), atol=1e-4)
+    assert np.abs(moved - _describe_array(model, images, channels)).max() > 1e-3
+    with pytest.raises(BadDataset, match='shift_m'):
+        whitened_checkpoint('missing.pt', [], '', 'out.pt', shift_pairs=1, shift_m=0.0)
+
+
 # ---------------------------------------------------------------------------------------------
 # distilling the yaw-averaged teacher into one pass
 

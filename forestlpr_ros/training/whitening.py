@@ -82,10 +82,16 @@ def fit_whitening(
 
 
 def describe_turned(
-    model: Any, images: np.ndarray, channels: slice, angles: np.ndarray, batch_size: int = 16
+    model: Any,
+    images: np.ndarray,
+    channels: slice,
+    angles: np.ndarray,
+    batch_size: int = 16,
+    shifts: np.ndarray | None = None,
 ) -> np.ndarray:
     """Descriptors (N, D) of cached images (N, S + 1, G, G) turned about the sensor by
-    ``angles`` (N,) radians (image rotation, as the training's augmentation does)."""
+    ``angles`` (N,) radians (image rotation, as the training's augmentation does), then moved
+    by ``shifts`` (N, 2) in half image widths when given."""
     import torch
 
     from forestlpr_ros.training.augment import transform_images
@@ -97,7 +103,10 @@ def describe_turned(
         for i in range(0, images.shape[0], batch_size):
             batch = torch.from_numpy(decode_bev(images[i : i + batch_size, channels]))
             turn = torch.from_numpy(angles[i : i + batch_size].astype(np.float32))
-            turned = transform_images(batch, turn).clamp_(0.0, 1.0)
+            move = None
+            if shifts is not None:
+                move = torch.from_numpy(shifts[i : i + batch_size].astype(np.float32))
+            turned = transform_images(batch, turn, move).clamp_(0.0, 1.0)
             out.append(torch.nn.functional.normalize(model(turned).float(), dim=-1).numpy())
     return np.concatenate(out, axis=0)
 
@@ -114,11 +123,17 @@ def whitened_checkpoint(
     yaw_pairs: int = 0,
     yaw_weight: float = 1.0,
     yaw_phases: int = 0,
+    shift_pairs: int = 0,
+    shift_m: float = 1.0,
     seed: int = 0,
     progress: bool = False,
 ) -> dict[str, Any]:
     """Fit the whitening of ``checkpoint`` on ``datasets`` and save the result to ``out``
     (atomically); returns what was fitted on (also written into the checkpoint metadata)."""
+    if shift_pairs < 0 or not shift_m > 0:
+        raise BadDataset(
+            f'need shift_pairs >= 0 and shift_m > 0, got {shift_pairs!r}, {shift_m!r}'
+        )
     if yaw_pairs < 0 or not yaw_weight > 0:
         raise BadDataset(
             f'need yaw_pairs >= 0 and yaw_weight > 0, got {yaw_pairs!r}, {yaw_weight!r}'
@@ -161,6 +176,16 @@ def whitened_checkpoint(
             angles = rng.uniform(-np.pi, np.pi, len(sequence))
             turned = describe_turned(model, sequence.slices, channels, angles)
             differences.append(np.sqrt(yaw_weight) * (plain - turned))
+    half_width = config.bev.size / 2.0
+    for _ in range(shift_pairs):
+        for sequence, plain in zip(sequences, described):
+            radius = shift_m * np.sqrt(rng.random(len(sequence))) / half_width
+            heading = rng.uniform(-np.pi, np.pi, len(sequence))
+            shifts = np.stack([radius * np.cos(heading), radius * np.sin(heading)], axis=1)
+            moved = describe_turned(
+                model, sequence.slices, channels, np.zeros(len(sequence)), shifts=shifts
+            )
+            differences.append(plain - moved)
     mean, matrix = fit_whitening(np.concatenate(described), np.concatenate(differences), shrinkage)
     whitened_config = dataclasses.replace(config.model, whitening=True, yaw_phases=phases)
     result = build_model(whitened_config, config.bev.num_slices, seed=0)
@@ -180,6 +205,8 @@ def whitened_checkpoint(
         'yaw_pairs': yaw_pairs,
         'yaw_weight': yaw_weight,
         'yaw_phases': phases,
+        'shift_pairs': shift_pairs,
+        'shift_m': shift_m,
     }
     metadata = dict(loaded.metadata)
     metadata['whitening'] = fitted
@@ -206,6 +233,10 @@ def main(argv: list[str] | None = None) -> int:
         default=0,
         help="the result's model.yaw_phases (0: the checkpoint's); the fit describes with it",
     )
+    parser.add_argument(
+        '--shift-pairs', type=int, default=0, help='moved copies of each submap (0: none)'
+    )
+    parser.add_argument('--shift-m', type=float, default=1.0, help='a moved copy, up to (m)')
     parser.add_argument('--threads', type=int, default=0)
     args = parser.parse_args(argv)
     if args.threads > 0:
@@ -224,6 +255,8 @@ def main(argv: list[str] | None = None) -> int:
             yaw_pairs=args.yaw_pairs,
             yaw_weight=args.yaw_weight,
             yaw_phases=args.yaw_phases,
+            shift_pairs=args.shift_pairs,
+            shift_m=args.shift_m,
             progress=sys.stderr.isatty(),
         )
     except ForestLPRError as err:
