@@ -347,6 +347,28 @@ def transform_images(
     return F.grid_sample(images, grid, mode='bilinear', padding_mode='zeros', align_corners=False)
 
 
+class ShiftAveraged(nn.Module):
+    """A descriptor averaged over translations: the normalised mean of ``model``'s unit
+    descriptors of the BEVs moved by each of ``offsets`` (``transform_images`` units); a
+    distillation teacher that is less sensitive to where the sensor stood."""
+
+    def __init__(self, model: nn.Module, offsets: list[tuple[float, float]]) -> None:
+        super().__init__()
+        self.model = model
+        self.offsets = [(float(dx), float(dy)) for dx, dy in offsets]
+
+    def forward(self, slices: torch.Tensor) -> torch.Tensor:
+        total = 0.0
+        for dx, dy in self.offsets:
+            moved = slices
+            if (dx, dy) != (0.0, 0.0):
+                shift = torch.tensor([[dx, dy]], dtype=slices.dtype).expand(len(slices), 2)
+                angles = torch.zeros(len(slices), dtype=slices.dtype)
+                moved = transform_images(slices, angles, shift).clamp(0.0, 1.0)
+            total = total + F.normalize(self.model(moved).float(), dim=-1)
+        return F.normalize(total, dim=-1)
+
+
 class ForestLPR(nn.Module):
     """BEV slices ``(B, S, H, W)`` float32 in [0, 1] -> descriptors ``(B, D)``, unit L2 norm.
 

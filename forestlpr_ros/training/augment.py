@@ -29,6 +29,18 @@ from forestlpr_ros.model.network import transform_images
 from forestlpr_ros.training.config import TrainingConfig
 
 
+def random_moves(
+    rng: np.random.Generator, count: int, shift_m: float, half_width_m: float
+) -> np.ndarray:
+    """(count, 2) float32 moves in ``transform_images`` units (half the BEV's width): each a
+    uniform draw over the disc of radius ``shift_m`` metres (radius first, then heading)."""
+    radius = shift_m * np.sqrt(rng.random(count)) / half_width_m
+    heading = rng.uniform(-math.pi, math.pi, count)
+    return np.stack([radius * np.cos(heading), radius * np.sin(heading)], axis=1).astype(
+        np.float32
+    )
+
+
 def _sector_mask(grid: int, centre: float, width: float) -> np.ndarray:
     """(G, G) bool: the cells whose bearing from the grid centre lies within ``width`` / 2
     radians of ``centre``."""
@@ -76,12 +88,7 @@ def augment_batch(
         for i, seed in enumerate(seeds):
             rng = np.random.default_rng(int(seed))
             if config.shift_m:
-                radius = config.shift_m * math.sqrt(rng.random())
-                direction = rng.uniform(-math.pi, math.pi)
-                shift[i] = (
-                    radius * math.cos(direction) / half_width_m,
-                    radius * math.sin(direction) / half_width_m,
-                )
+                shift[i] = random_moves(rng, 1, config.shift_m, half_width_m)[0]
             out[i] = degrade(images[i], rng, config)
         images = out
         shifts = torch.from_numpy(shift) if config.shift_m else None

@@ -24,15 +24,11 @@ def with_canonical_yaw(checkpoint: str | Path, order: int, out: str | Path) -> s
     """Save ``checkpoint``'s weights under ``model.canonical_yaw`` = ``order`` to ``out``
     (0 turns it off); returns the weights' digest (unchanged: only the configuration moves)."""
     from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
-    from forestlpr_ros.model.network import build_model
-    from forestlpr_ros.training.trainer import transfer_weights
+    from forestlpr_ros.training.trainer import rebuilt
 
     loaded = load_checkpoint(checkpoint)
     model_config = dataclasses.replace(loaded.config.model, canonical_yaw=order)
-    model = build_model(model_config, loaded.config.bev.num_slices, seed=0)
-    left = transfer_weights(loaded.model, model)
-    if left:
-        raise ForestLPRError(f'weights left unset: {left!r}')
+    model = rebuilt(loaded.model, model_config, loaded.config.bev.num_slices, complete=True)
     metadata = dict(loaded.metadata)
     metadata['canonical_yaw'] = {'order': order, 'source_digest': loaded.weights_digest}
     config = dataclasses.replace(loaded.config, model=model_config)

@@ -82,28 +82,9 @@ def shift_averaged(model, offsets: list[tuple[float, float]]):
     moved by each of ``offsets`` (the model itself when there is only the zero offset)."""
     if len(offsets) == 1 and offsets[0] == (0.0, 0.0):
         return model
-    import torch
-    import torch.nn.functional as F
+    from forestlpr_ros.model.network import ShiftAveraged
 
-    from forestlpr_ros.model.network import transform_images
-
-    class ShiftAveraged(torch.nn.Module):
-        def __init__(self) -> None:
-            super().__init__()
-            self.model = model
-
-        def forward(self, slices: torch.Tensor) -> torch.Tensor:
-            total = 0.0
-            for dx, dy in offsets:
-                moved = slices
-                if (dx, dy) != (0.0, 0.0):
-                    shift = torch.tensor([[dx, dy]], dtype=slices.dtype).expand(len(slices), 2)
-                    angles = torch.zeros(len(slices), dtype=slices.dtype)
-                    moved = transform_images(slices, angles, shift).clamp(0.0, 1.0)
-                total = total + F.normalize(self.model(moved).float(), dim=-1)
-            return F.normalize(total, dim=-1)
-
-    return ShiftAveraged()
+    return ShiftAveraged(model, offsets)
 
 
 def teacher_targets(
@@ -171,10 +152,11 @@ def distill(
     import torch.nn.functional as F
 
     from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
-    from forestlpr_ros.model.network import build_model, transform_images
+    from forestlpr_ros.model.network import transform_images
+    from forestlpr_ros.training.augment import random_moves
     from forestlpr_ros.training.data import decode_bev
     from forestlpr_ros.training.heldout import cache_config, checkpoint_channels
-    from forestlpr_ros.training.trainer import transfer_weights
+    from forestlpr_ros.training.trainer import rebuilt, transfer_weights
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -187,6 +169,7 @@ def distill(
             f'yaw phases need the polar stem; {checkpoint!r} has {config.model.stem!r}'
         )
     channels = checkpoint_channels(config, cache_config(config))
+    half_width_m = config.bev.size / 2.0
     images = [s.slices[np.flatnonzero(s.valid)] for s in sequences]
     labels = [f'{s.env}/{s.name}:{int(s.valid.sum())}' for s in sequences]
     count = sum(len(block) for block in images)
@@ -205,8 +188,7 @@ def distill(
         targets = np.load(targets_path, allow_pickle=False)
         log(f'teacher targets: {targets.shape[0]} submaps read from {targets_path}')
     else:
-        teacher = build_model(teacher_config, config.bev.num_slices, seed=0)
-        transfer_weights(loaded.model, teacher)
+        teacher = rebuilt(loaded.model, teacher_config, config.bev.num_slices)
         started, done = time.monotonic(), [0]
 
         def progress(n: int) -> None:
@@ -230,8 +212,7 @@ def distill(
 
     if canonical_yaw is not None:
         student_config = dataclasses.replace(student_config, canonical_yaw=canonical_yaw)
-    student = build_model(student_config, config.bev.num_slices, seed=0)
-    transfer_weights(loaded.model, student)
+    student = rebuilt(loaded.model, student_config, config.bev.num_slices)
     optimizer = torch.optim.AdamW(student.parameters(), lr=lr, weight_decay=weight_decay)
     start = 0
     state_path, student_path = out / STATE_FILE, out / STUDENT_FILE
@@ -273,20 +254,20 @@ def distill(
                 described.append(F.normalize(student(turned), dim=-1))
             if student_shift_m > 0:
                 moved = torch.zeros(len(probe_rows), 2)
-                moved[:, 0] = student_shift_m / (config.bev.size / 2.0)
+                moved[:, 0] = student_shift_m / half_width_m
                 zero = torch.zeros(len(probe_rows))
                 shifted = transform_images(probe_images, zero, moved).clamp(0.0, 1.0)
                 shifted = F.normalize(student(shifted), dim=-1)
         student.train()
         to_target = [float((d * probe_targets).sum(-1).mean()) for d in described]
         to_plain = [float((d * described[0]).sum(-1).mean()) for d in described[1:]]
-        out = {
+        scores = {
             'cos_to_teacher': float(np.mean(to_target)),
             'cos_to_unturned': float(np.mean(to_plain)),
         }
         if student_shift_m > 0:
-            out['cos_shifted_to_unshifted'] = float((shifted * described[0]).sum(-1).mean())
-        return out
+            scores['cos_shifted_to_unshifted'] = float((shifted * described[0]).sum(-1).mean())
+        return scores
 
     summary: dict[str, Any] = {}
     if start == 0:
@@ -300,10 +281,7 @@ def distill(
         angles = torch.from_numpy(rng.uniform(0.0, 2.0 * math.pi, batch_size).astype(np.float32))
         moves = None
         if student_shift_m > 0:
-            radius = student_shift_m * np.sqrt(rng.random(batch_size)) / (config.bev.size / 2.0)
-            heading = rng.uniform(0.0, 2.0 * math.pi, batch_size)
-            moves = np.stack([radius * np.cos(heading), radius * np.sin(heading)], 1)
-            moves = torch.from_numpy(moves.astype(np.float32))
+            moves = torch.from_numpy(random_moves(rng, batch_size, student_shift_m, half_width_m))
         images_in = torch.from_numpy(batch_images(rows))
         turned = transform_images(images_in, angles, moves).clamp(0.0, 1.0)
         for group in optimizer.param_groups:

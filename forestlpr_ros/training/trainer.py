@@ -139,6 +139,20 @@ def transfer_weights(
     return left
 
 
+def rebuilt(
+    source: torch.nn.Module, model_config, num_slices: int, *, complete: bool = False
+) -> torch.nn.Module:
+    """``source``'s weights in a new network built with other model settings (phases,
+    whitening, canonical turn); ``complete`` refuses a target with weights left unset."""
+    from forestlpr_ros.model.network import build_model
+
+    model = build_model(model_config, num_slices, seed=0)
+    left = transfer_weights(source, model)
+    if complete and left:
+        raise BadCheckpoint(f'weights left unset: {left!r}')
+    return model
+
+
 class Trainer:
     """Runs both stages on ``train_set``, validates on ``val_sequences``, writes ``out_dir``."""
 
@@ -769,6 +783,7 @@ __all__ = [
     'Distributed',
     'Trainer',
     'describe_samples',
+    'rebuilt',
     'transfer_weights',
     'validation_metrics',
 ]

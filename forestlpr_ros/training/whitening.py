@@ -141,10 +141,10 @@ def whitened_checkpoint(
     import torch
 
     from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
-    from forestlpr_ros.model.network import build_model
+    from forestlpr_ros.training.augment import random_moves
     from forestlpr_ros.training.data import load_cached_dataset
     from forestlpr_ros.training.heldout import cache_config, checkpoint_channels
-    from forestlpr_ros.training.trainer import _describe_array, transfer_weights
+    from forestlpr_ros.training.trainer import _describe_array, rebuilt
 
     loaded = load_checkpoint(checkpoint)
     config = loaded.config
@@ -152,8 +152,7 @@ def whitened_checkpoint(
     channels = checkpoint_channels(config, base)
     phases = yaw_phases or config.model.yaw_phases
     unwhitened = dataclasses.replace(config.model, whitening=False, yaw_phases=phases)
-    model = build_model(unwhitened, config.bev.num_slices, seed=0)
-    transfer_weights(loaded.model, model)
+    model = rebuilt(loaded.model, unwhitened, config.bev.num_slices)
     sequences = load_cached_dataset(datasets, base, cache_dir, voxel_size=2.0, progress=progress)
     if not sequences:
         raise BadDataset(f'no sequences under {datasets!r}')
@@ -179,17 +178,14 @@ def whitened_checkpoint(
     half_width = config.bev.size / 2.0
     for _ in range(shift_pairs):
         for sequence, plain in zip(sequences, described):
-            radius = shift_m * np.sqrt(rng.random(len(sequence))) / half_width
-            heading = rng.uniform(-np.pi, np.pi, len(sequence))
-            shifts = np.stack([radius * np.cos(heading), radius * np.sin(heading)], axis=1)
+            shifts = random_moves(rng, len(sequence), shift_m, half_width)
             moved = describe_turned(
                 model, sequence.slices, channels, np.zeros(len(sequence)), shifts=shifts
             )
             differences.append(plain - moved)
     mean, matrix = fit_whitening(np.concatenate(described), np.concatenate(differences), shrinkage)
     whitened_config = dataclasses.replace(config.model, whitening=True, yaw_phases=phases)
-    result = build_model(whitened_config, config.bev.num_slices, seed=0)
-    transfer_weights(model, result)
+    result = rebuilt(model, whitened_config, config.bev.num_slices)
     with torch.no_grad():
         result.whitening_mean.copy_(torch.from_numpy(mean).float())
         result.whitening_matrix.copy_(torch.from_numpy(matrix).float())
