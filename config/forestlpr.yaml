@@ -59,6 +59,7 @@ model:
   whitening: true
   yaw_phases: 1
   canonical_yaw: 0
+  heading_shifts: []
 database:
   index: flat
   hnsw_m: 32

@@ -198,7 +198,11 @@ class ModelConfig:
     is first turned by the phase of its k-th angular harmonic of density, divided by k (at most
     half a period of 360 / k degrees), so that two views of a place from any two headings
     meet the sector borders alike (k must divide the number of sectors, so the turns left
-    are whole sectors, which the stem ignores).
+    are whole sectors, which the stem ignores). ``heading_shifts`` (BEV cells, each > 0): the
+    descriptor is the mean of the whitened descriptors of the BEV and of its copies moved by
+    +- each value along the sensor's x axis (1 + 2 n passes, one batch): a revisit's nearest
+    submap lies up to half a keyframe spacing ahead or behind along the path, which moves the
+    polar image's centre (and the descriptor) more than anything else between two visits.
     """
 
     WHERE: ClassVar[str] = 'model'
@@ -234,10 +238,18 @@ class ModelConfig:
     canonical_yaw: int = setting(
         0, '[0, 64]', 'angular harmonic whose phase turns the BEV before the polar stem (0: off)'
     )
+    heading_shifts: tuple[float, ...] = setting(
+        (), '', 'descriptors averaged over the BEV moved by +- each (cells) along the heading'
+    )
 
     def __post_init__(self) -> None:
         self.levels = tuple(self.levels)
+        self.heading_shifts = tuple(float(v) for v in self.heading_shifts)
         check_section(self)
+        require(
+            all(0.0 < v <= 64.0 for v in self.heading_shifts),
+            f'model.heading_shifts must be BEV cells in (0, 64], got {self.heading_shifts!r}',
+        )
         require(
             self.image_size % self.patch_size == 0,
             'model.image_size must be a multiple of model.patch_size',
@@ -697,6 +709,8 @@ def is_checkpoint_field(dotted: str) -> bool:
 
 
 def config_hash(*sections: Any) -> str:
-    """A short stable hash identifying sections (e.g. what a descriptor depends on)."""
-    payload = json.dumps([to_dict(s) for s in sections], sort_keys=True)
+    """A short stable hash identifying sections (dataclasses or their plain dicts)."""
+    payload = json.dumps(
+        [s if isinstance(s, dict) else to_dict(s) for s in sections], sort_keys=True
+    )
     return hashlib.sha256(payload.encode()).hexdigest()[:16]

@@ -86,6 +86,19 @@ def test_identity_depends_on_config_and_weights(config):
     assert descriptor_identity(with_overrides(config, {'database.top_k': 3}), model) == base
 
 
+def test_a_later_setting_at_its_neutral_value_keeps_the_identity_of_saved_maps(config):
+    """``model.heading_shifts`` came after databases were saved: while empty, the identity is
+    the one computed without it (those maps keep loading); set, the descriptor differs."""
+    from forestlpr_ros.config import config_hash, to_dict
+
+    model = build_model(config.model, 5, seed=0)
+    sections = [to_dict(config.preprocess), to_dict(config.bev), to_dict(config.model)]
+    del sections[2]['heading_shifts']
+    assert descriptor_identity(config).split('-')[0] == config_hash(*sections)
+    shifted = with_overrides(config, {'model.heading_shifts': [2.0]})
+    assert descriptor_identity(shifted, model) != descriptor_identity(config, model)
+
+
 def test_truncated_and_garbage_files_are_rejected(saved, tmp_path):
     path = saved[0]
     data = path.read_bytes()

@@ -1123,9 +1123,43 @@ def test_canonical_yaw_is_turned_on_without_touching_the_weights(tmp_path, seque
     assert with_canonical_yaw(teacher_path, 4, out) == before.weights_digest
     after = load_checkpoint(out)
     assert after.config.model.canonical_yaw == 4
-    assert after.metadata['canonical_yaw']['source_digest'] == before.weights_digest
+    assert after.metadata['model_settings']['source_digest'] == before.weights_digest
     images = torch.from_numpy(np.asarray(sequences[0].slices[:3, 0:5], np.float32) / 255.0)
     with torch.no_grad():
         assert (after.model.eval()(images) - before.model.eval()(images)).abs().max() > 1e-6
     assert main(['--checkpoint', str(teacher_path), '--order', '3', '--out', str(out)]) == 2
     assert load_checkpoint(out).config.model.canonical_yaw == 4  # the refused one wrote nothing
+
+
+def test_model_settings_change_test_time_options_only_and_keep_the_weights(
+    tmp_path, sequences
+) -> None:
+    """``training.settings``: heading shifts (and yaw phases) set on a trained checkpoint; the
+    weights digest stays, the descriptor changes; a setting that needs other weights or a
+    bad value is refused and writes nothing."""
+    from forestlpr_ros.errors import BadConfig
+    from forestlpr_ros.model.checkpoint import load_checkpoint
+    from forestlpr_ros.training.settings import main, with_model_settings
+
+    teacher_path = _polar_teacher(tmp_path)
+    before = load_checkpoint(teacher_path)
+    out = tmp_path / 'shifted.pt'
+    changes = {'heading_shifts': [2.0], 'yaw_phases': 2}
+    assert with_model_settings(teacher_path, changes, out) == before.weights_digest
+    after = load_checkpoint(out)
+    assert after.config.model.heading_shifts == (2.0,) and after.config.model.yaw_phases == 2
+    assert after.metadata['model_settings'] == {
+        'heading_shifts': [2.0],  # stored as JSON
+        'yaw_phases': 2,
+        'source_digest': before.weights_digest,
+    }
+    images = torch.from_numpy(np.asarray(sequences[0].slices[:3, 0:5], np.float32) / 255.0)
+    with torch.no_grad():
+        assert (after.model.eval()(images) - before.model.eval()(images)).abs().max() > 1e-6
+    with pytest.raises(BadConfig, match='without retraining'):
+        with_model_settings(teacher_path, {'depth': 2}, tmp_path / 'deep.pt')
+    assert not (tmp_path / 'deep.pt').exists()
+    bad = ['--checkpoint', str(teacher_path), '--set', 'heading_shifts=[0]', '--out', str(out)]
+    assert main(bad) == 2
+    assert load_checkpoint(out).config.model.heading_shifts == (2.0,)  # nothing written
+    assert main(['--checkpoint', str(teacher_path), '--set', 'nonsense', '--out', str(out)]) == 2

@@ -42,6 +42,9 @@ FORMAT = 'forestlpr-checkpoint'
 VERSION = 1
 DESCRIPTOR_SECTIONS = ('preprocess', 'bev', 'model')
 DIGEST_CHARS = 16
+#: Model settings added after databases were saved, left out of the descriptor identity while
+#: at these values (where the descriptor is what it was before they existed).
+LATER_MODEL_SETTINGS: dict[str, Any] = {'heading_shifts': []}
 
 
 def weights_digest(weights: nn.Module | dict[str, torch.Tensor]) -> str:
@@ -62,11 +65,16 @@ def descriptor_identity(
 ) -> str:
     """Identity of the descriptors a (config, weights) pair produces: ``'<cfg>-<weights>'``.
 
-    ``<cfg>`` is ``config_hash`` of the preprocess, bev and model sections; ``<weights>`` is
+    ``<cfg>`` is ``config_hash`` of the preprocess, bev and model sections (without the
+    ``LATER_MODEL_SETTINGS`` at their neutral values, so saved maps keep loading); ``<weights>`` is
     :func:`weights_digest` (``weights`` may be the digest itself, a model or a state dict);
     without weights the identity is ``'<cfg>'`` alone.
     """
-    sections = config_hash(*(getattr(config, name) for name in DESCRIPTOR_SECTIONS))
+    plain = {name: to_dict(getattr(config, name)) for name in DESCRIPTOR_SECTIONS}
+    for key, neutral in LATER_MODEL_SETTINGS.items():
+        if plain['model'].get(key) == neutral:
+            del plain['model'][key]
+    sections = config_hash(*(plain[name] for name in DESCRIPTOR_SECTIONS))
     if weights is None:
         return sections
     digest = weights if isinstance(weights, str) else weights_digest(weights)

@@ -533,13 +533,33 @@ class ForestLPR(nn.Module):
         if self.config.canonical_yaw:
             angles = canonical_angles(slices, self.config.canonical_yaw).to(slices.dtype)
             slices = transform_images(slices, angles).clamp(0.0, 1.0)
+        batch = slices.shape[0]
+        if self.config.heading_shifts:
+            slices = self.heading_copies(slices)
         phases = self.config.yaw_phases
         if phases > 1:
             slices = self.turned_phases(slices)
-        batch = slices.shape[0]
+        copies = slices.shape[0]
         tokens = self.tokens(self.images(slices))
-        tokens = tokens.reshape(batch, -1, *tokens.shape[1:])
-        return self.aggregate(self.fuse(tokens), phases)
+        tokens = tokens.reshape(copies, -1, *tokens.shape[1:])
+        descriptor = self.aggregate(self.fuse(tokens), phases)
+        if copies // phases > batch:
+            descriptor = descriptor.reshape(-1, batch, descriptor.shape[-1]).sum(dim=0)
+            descriptor = F.normalize(descriptor, dim=-1)
+        return descriptor
+
+    def heading_copies(self, slices: torch.Tensor) -> torch.Tensor:
+        """``(B, S, G, G)`` -> ``(Q B, S, G, G)``: the slices, then moved by + and - each of
+        ``model.heading_shifts`` cells along x (the image rows), copy-major."""
+        batch, grid = slices.shape[0], slices.shape[-1]
+        zero = torch.zeros(batch, dtype=slices.dtype, device=slices.device)
+        copies = [slices]
+        for cells in self.config.heading_shifts:
+            for sign in (1.0, -1.0):
+                move = torch.zeros(batch, 2, dtype=slices.dtype, device=slices.device)
+                move[:, 1] = sign * cells / (grid / 2.0)
+                copies.append(transform_images(slices, zero, move).clamp(0.0, 1.0))
+        return torch.cat(copies)
 
     def turned_phases(self, slices: torch.Tensor) -> torch.Tensor:
         """``(B, S, G, G)`` -> ``(P B, S, G, G)``: the slices turned by k / P of a polar

@@ -4,7 +4,8 @@ A network trained on randomly turned BEVs (the distillation's student) handles a
 turning every input to the canonical phase of its density's K-th angular harmonic before the
 polar stem (``model.canonical_yaw`` K) needs no retraining: two views of a place from any
 headings then meet the 30-degree sectors alike instead of at random offsets. The metadata
-keeps everything it had and adds the order and the source's digest.
+keeps everything it had and adds the order and the source's digest (``model_settings``;
+see forestlpr_ros.training.settings, which changes any of these test-time settings).
 
     python -m forestlpr_ros.training.canonical --checkpoint results/train/x_w.pt --order 12 \\
         --out results/train/x_c.pt
@@ -13,7 +14,6 @@ keeps everything it had and adds the order and the source's digest.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from pathlib import Path
 
@@ -23,16 +23,9 @@ from forestlpr_ros.errors import ForestLPRError
 def with_canonical_yaw(checkpoint: str | Path, order: int, out: str | Path) -> str:
     """Save ``checkpoint``'s weights under ``model.canonical_yaw`` = ``order`` to ``out``
     (0 turns it off); returns the weights' digest (unchanged: only the configuration moves)."""
-    from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
-    from forestlpr_ros.training.trainer import rebuilt
+    from forestlpr_ros.training.settings import with_model_settings
 
-    loaded = load_checkpoint(checkpoint)
-    model_config = dataclasses.replace(loaded.config.model, canonical_yaw=order)
-    model = rebuilt(loaded.model, model_config, loaded.config.bev.num_slices, complete=True)
-    metadata = dict(loaded.metadata)
-    metadata['canonical_yaw'] = {'order': order, 'source_digest': loaded.weights_digest}
-    config = dataclasses.replace(loaded.config, model=model_config)
-    return save_checkpoint(out, model, config, metadata)
+    return with_model_settings(checkpoint, {'canonical_yaw': order}, out)
 
 
 def main(argv: list[str] | None = None) -> int:
