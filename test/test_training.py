@@ -1049,6 +1049,36 @@ def test_distillation_teacher_averages_over_shifts(tmp_path, sequences) -> None:
     assert np.abs(targets[:3] - plain).max() > 1e-3  # the shifts do change it
 
 
+def test_a_heading_shift_checkpoint_teaches_its_average_and_keeps_it_through_whitening(
+    tmp_path, sequences
+) -> None:
+    """``model.heading_shifts`` on the teacher: its averaged descriptors are the targets (one
+    phase, no --shift-m needed) and the student runs one pass; the whitening of such a
+    checkpoint describes single passes and the result keeps the shifts."""
+    from forestlpr_ros.model.checkpoint import load_checkpoint
+    from forestlpr_ros.training.data import decode_bev
+    from forestlpr_ros.training.distill import TARGETS_FILE, distill
+    from forestlpr_ros.training.settings import with_model_settings
+    from forestlpr_ros.training.whitening import fit_configs
+
+    plain_path = _polar_teacher(tmp_path)
+    shifted_path = tmp_path / 'shifted.pt'
+    with_model_settings(plain_path, {'heading_shifts': [3.0]}, shifted_path)
+    out = tmp_path / 'heading'
+    distill(
+        shifted_path, sequences[:1], out, phases=1, steps=2, batch_size=4, save_every=2,
+        probe_every=2, probe_count=4, log=lambda line: None,
+    )  # fmt: skip
+    assert load_checkpoint(out / 'last.pt').config.model.heading_shifts == ()
+    images = torch.from_numpy(decode_bev(sequences[0].slices[:3, 0:5]))
+    with torch.no_grad():
+        expected = load_checkpoint(shifted_path).model.eval()(images).numpy()
+    np.testing.assert_allclose(np.load(out / TARGETS_FILE)[:3], expected, atol=1e-5)
+    describing, result = fit_configs(load_checkpoint(shifted_path).config.model, 2)
+    assert describing.heading_shifts == () and not describing.whitening
+    assert result.heading_shifts == (3.0,) and result.whitening and result.yaw_phases == 2
+
+
 def test_distillation_in_the_whitened_space_keeps_the_whitening(tmp_path, sequences) -> None:
     """``whitened``: the targets are the checkpoint's own whitened descriptors (averaged over
     the shifts), the student keeps the same fixed whitening; refused without one."""
@@ -1098,7 +1128,7 @@ def test_distillation_resumes_exactly_and_refuses_bad_arguments(tmp_path, sequen
     whole = load_checkpoint(tmp_path / 'whole' / STUDENT_FILE)
     parts = load_checkpoint(tmp_path / 'parts' / STUDENT_FILE)
     assert whole.weights_digest == parts.weights_digest
-    with pytest.raises(BadDataset, match='at least 2 yaw phases or a shift'):
+    with pytest.raises(BadDataset, match='at least 2 yaw phases, a shift'):
         distill(teacher_path, sequences, tmp_path / 'x', phases=1, **quiet)
     with pytest.raises(BadDataset, match='student_shift_m'):
         distill(teacher_path, sequences, tmp_path / 'x', shift_m=1.0, student_shift_m=-1.0)

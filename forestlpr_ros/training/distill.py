@@ -62,10 +62,11 @@ PROBE_DEGREES = (0.0, 7.5, 15.0, 52.5)
 
 def _networks(model_config, phases: int, whitened: bool):
     """The teacher's and the student's model configurations: P phases and one, both without
-    the whitening, or both with the checkpoint's (``whitened``)."""
+    the whitening, or both with the checkpoint's (``whitened``); the teacher keeps the
+    checkpoint's ``model.heading_shifts`` (its average), the student runs one pass."""
     keep = model_config.whitening and whitened
     teacher = dataclasses.replace(model_config, whitening=keep, yaw_phases=phases)
-    return teacher, dataclasses.replace(teacher, yaw_phases=1)
+    return teacher, dataclasses.replace(teacher, yaw_phases=1, heading_shifts=())
 
 
 def shift_offsets(shift_m: float, bev_size_m: float) -> list[tuple[float, float]]:
@@ -135,11 +136,8 @@ def distill(
     """Run the distillation (module docstring) on the cached training ``sequences``
     (:func:`forestlpr_ros.training.data.load_cached_dataset`); returns the last step's
     summary."""
-    if phases < 1 or shift_m < 0 or (phases == 1 and shift_m == 0):
-        raise BadDataset(
-            f'a teacher averages over at least 2 yaw phases or a shift > 0 m, got phases '
-            f'{phases!r} and shift_m {shift_m!r}'
-        )
+    if phases < 1 or shift_m < 0:
+        raise BadDataset(f'need phases >= 1 and shift_m >= 0, got {phases!r}, {shift_m!r}')
     if student_shift_m is None:
         student_shift_m = shift_m
     if student_shift_m < 0:
@@ -162,6 +160,11 @@ def distill(
     out.mkdir(parents=True, exist_ok=True)
     loaded = load_checkpoint(checkpoint)
     config = loaded.config
+    if phases == 1 and shift_m == 0 and not config.model.heading_shifts:
+        raise BadDataset(
+            f'a teacher averages over at least 2 yaw phases, a shift > 0 m or its '
+            f'model.heading_shifts, got phases {phases!r}, shift_m {shift_m!r} and none'
+        )
     if whitened and not config.model.whitening:
         raise BadCheckpoint(f'{checkpoint!r} has no whitening to distil in')
     if config.model.stem != 'polar':

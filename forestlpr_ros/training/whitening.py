@@ -10,8 +10,12 @@ learns from BoW") fixes that in closed form from matching pairs, no gradient ste
    ``--time-window-s`` apart), shrunk towards its mean variance by ``--shrinkage``;
    with ``--yaw-pairs K``, also the differences between each submap and K copies of its
    BEV turned by random yaws (weighted by ``--yaw-weight``), so that what a turn of the
-   robot changes is scaled down too; ``--yaw-phases P`` fits the whitening of the model
-   with ``model.yaw_phases`` P (its descriptors averaged over P turns inside a sector);
+   robot changes is scaled down too; ``--shift-pairs K --shift-m S`` likewise with copies
+   moved by up to S m (``--shift-along heading``: along the sensor's x axis only);
+   ``--yaw-phases P`` fits the whitening of the model with ``model.yaw_phases`` P (its
+   descriptors averaged over P turns inside a sector); a checkpoint's
+   ``model.heading_shifts`` stay in the result, and the fit describes single passes (the
+   whitening applies to each pass before their average);
 2. ``W = C_S^(-1/2)``: what varies between views of one place is scaled down;
 3. the eigenvectors ``U`` of the covariance of all whitened training descriptors, largest
    first: ``P = U^T W``, and the descriptor becomes ``L2Norm(P (G - m))``, ``m`` the mean
@@ -38,6 +42,8 @@ from typing import Any
 import numpy as np
 
 from forestlpr_ros.errors import BadDataset, ForestLPRError
+
+SHIFT_DIRECTIONS = ('any', 'heading')
 
 
 def matching_pairs(
@@ -111,6 +117,16 @@ def describe_turned(
     return np.concatenate(out, axis=0)
 
 
+def fit_configs(model_config, phases: int):
+    """The model configuration the fit describes with (unwhitened, ``phases`` yaw phases,
+    single passes) and the result's (whitened, the same phases, the source's heading
+    shifts, averaged after the whitening of each pass)."""
+    describing = dataclasses.replace(
+        model_config, whitening=False, yaw_phases=phases, heading_shifts=()
+    )
+    return describing, dataclasses.replace(model_config, whitening=True, yaw_phases=phases)
+
+
 def whitened_checkpoint(
     checkpoint: str | Path,
     datasets: list[str],
@@ -125,6 +141,7 @@ def whitened_checkpoint(
     yaw_phases: int = 0,
     shift_pairs: int = 0,
     shift_m: float = 1.0,
+    shift_along: str = 'any',
     seed: int = 0,
     progress: bool = False,
 ) -> dict[str, Any]:
@@ -134,6 +151,8 @@ def whitened_checkpoint(
         raise BadDataset(
             f'need shift_pairs >= 0 and shift_m > 0, got {shift_pairs!r}, {shift_m!r}'
         )
+    if shift_along not in SHIFT_DIRECTIONS:
+        raise BadDataset(f'shift_along must be one of {SHIFT_DIRECTIONS!r}, got {shift_along!r}')
     if yaw_pairs < 0 or not yaw_weight > 0:
         raise BadDataset(
             f'need yaw_pairs >= 0 and yaw_weight > 0, got {yaw_pairs!r}, {yaw_weight!r}'
@@ -151,7 +170,7 @@ def whitened_checkpoint(
     base = cache_config(config)
     channels = checkpoint_channels(config, base)
     phases = yaw_phases or config.model.yaw_phases
-    unwhitened = dataclasses.replace(config.model, whitening=False, yaw_phases=phases)
+    unwhitened, whitened_config = fit_configs(config.model, phases)
     model = rebuilt(loaded.model, unwhitened, config.bev.num_slices)
     sequences = load_cached_dataset(datasets, base, cache_dir, voxel_size=2.0, progress=progress)
     if not sequences:
@@ -179,12 +198,14 @@ def whitened_checkpoint(
     for _ in range(shift_pairs):
         for sequence, plain in zip(sequences, described):
             shifts = random_moves(rng, len(sequence), shift_m, half_width)
+            if shift_along == 'heading':  # the same lengths, along the image rows (x)
+                shifts = np.stack([np.zeros(len(shifts)), np.hypot(*shifts.T)], axis=1)
+                shifts[rng.random(len(shifts)) < 0.5, 1] *= -1.0
             moved = describe_turned(
                 model, sequence.slices, channels, np.zeros(len(sequence)), shifts=shifts
             )
             differences.append(plain - moved)
     mean, matrix = fit_whitening(np.concatenate(described), np.concatenate(differences), shrinkage)
-    whitened_config = dataclasses.replace(config.model, whitening=True, yaw_phases=phases)
     result = rebuilt(model, whitened_config, config.bev.num_slices)
     with torch.no_grad():
         result.whitening_mean.copy_(torch.from_numpy(mean).float())
@@ -203,6 +224,7 @@ def whitened_checkpoint(
         'yaw_phases': phases,
         'shift_pairs': shift_pairs,
         'shift_m': shift_m,
+        'shift_along': shift_along,
     }
     metadata = dict(loaded.metadata)
     metadata['whitening'] = fitted
@@ -233,6 +255,12 @@ def main(argv: list[str] | None = None) -> int:
         '--shift-pairs', type=int, default=0, help='moved copies of each submap (0: none)'
     )
     parser.add_argument('--shift-m', type=float, default=1.0, help='a moved copy, up to (m)')
+    parser.add_argument(
+        '--shift-along',
+        choices=SHIFT_DIRECTIONS,
+        default='any',
+        help="moved copies in any direction or along the sensor's heading only",
+    )
     parser.add_argument('--threads', type=int, default=0)
     args = parser.parse_args(argv)
     if args.threads > 0:
@@ -253,6 +281,7 @@ def main(argv: list[str] | None = None) -> int:
             yaw_phases=args.yaw_phases,
             shift_pairs=args.shift_pairs,
             shift_m=args.shift_m,
+            shift_along=args.shift_along,
             progress=sys.stderr.isatty(),
         )
     except ForestLPRError as err:
