@@ -250,8 +250,12 @@ evaluate() {
   mkdir -p results
   $FL evaluate "${EVAL_ARGS[@]}" --checkpoint forestlpr_ros/weights/forestlpr_cpu.pt \
     --out results/eval_cpu --json > results/eval_cpu.json
-  # the default policy.distance_threshold of the weights: their pooled max-F1 threshold
-  $PY -m forestlpr_ros.training.operating_point \
+  # the weights' pooled max-F1 threshold, recorded in their metadata; the shipped pipeline
+  # keeps policy.distance_threshold 2.0 (the re-ranking and the verification decide);
+  # OPERATING_POINT=gate makes the max-F1 threshold the gate instead
+  local record=(--record-only)
+  [ "${OPERATING_POINT:-record}" = gate ] && record=()
+  $PY -m forestlpr_ros.training.operating_point "${record[@]}" \
     --checkpoint forestlpr_ros/weights/forestlpr_cpu.pt --results results/eval_cpu/results.json
   $PY -m forestlpr_ros.training.yaw --checkpoint forestlpr_ros/weights/forestlpr_cpu.pt \
     --dataset "$DATA/eval" --count 8 --angles 8 --json > results/yaw_cpu.json

@@ -206,6 +206,12 @@ def test_operating_point_is_written_into_the_checkpoint(saved, tmp_path):
     with pytest.raises(BadDataset):
         read_operating_point(results, 'other')
     assert main(['--checkpoint', str(path), '--results', str(tmp_path / 'missing.json')]) == 1
+    recorded = dict(point, threshold=0.5)
+    results.write_text(json.dumps({'operating_point': {'forestlpr': recorded}}))
+    assert main(['--checkpoint', str(path), '--results', str(results), '--record-only']) == 0
+    loaded = load_checkpoint(path)
+    assert loaded.config.policy.distance_threshold == 0.0431  # kept
+    assert loaded.metadata['operating_point'] == recorded
 
 
 def test_stored_config_is_read_without_torch(saved, tmp_path, config):

@@ -6,7 +6,11 @@ node and the CLI take the policy from the checkpoint's configuration. The value 
 that checkpoint; the weights and the descriptor identity are unchanged.
 
 ``python -m forestlpr_ros.training.operating_point --checkpoint FILE --results
-results/eval_cpu/results.json [--method forestlpr]``
+results/eval_cpu/results.json [--method forestlpr] [--record-only]``
+
+``--record-only`` keeps the checkpoint's ``policy.distance_threshold`` and only records the
+point in its metadata: for a pipeline that lets the re-ranking and the verification decide
+(the shipped weights gate at 2.0, which lets every re-ranked match reach them).
 """
 
 from __future__ import annotations
@@ -34,18 +38,21 @@ def read_operating_point(results: str | Path, method: str = 'forestlpr') -> dict
     return point
 
 
-def write_operating_point(checkpoint: str | Path, point: dict[str, Any]) -> float:
-    """Set ``policy.distance_threshold`` of ``checkpoint`` (atomically) and record ``point`` in
-    its metadata. Returns the threshold."""
+def write_operating_point(
+    checkpoint: str | Path, point: dict[str, Any], *, record_only: bool = False
+) -> float:
+    """Set ``policy.distance_threshold`` of ``checkpoint`` (atomically; not with
+    ``record_only``) and record ``point`` in its metadata. Returns the threshold in force."""
     loaded = load_checkpoint(checkpoint)
-    threshold = float(point['threshold'])
-    config = with_overrides(loaded.config, {'policy.distance_threshold': threshold})
+    config = loaded.config
+    if not record_only:
+        config = with_overrides(config, {'policy.distance_threshold': float(point['threshold'])})
     metadata = dict(loaded.metadata)
     metadata['operating_point'] = point
     digest = save_checkpoint(checkpoint, loaded.model, config, metadata)
     if digest != loaded.weights_digest:
         raise ForestLPRError(f'weights changed while rewriting {str(checkpoint)!r}')
-    return threshold
+    return config.policy.distance_threshold
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -53,16 +60,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--checkpoint', required=True, metavar='FILE')
     parser.add_argument('--results', required=True, metavar='JSON', help='evaluate results.json')
     parser.add_argument('--method', default='forestlpr', help='row of the results (forestlpr)')
+    parser.add_argument(
+        '--record-only',
+        action='store_true',
+        help='keep policy.distance_threshold; only record the point in the metadata',
+    )
     args = parser.parse_args(argv)
     try:
         point = read_operating_point(args.results, args.method)
-        threshold = write_operating_point(args.checkpoint, point)
+        threshold = write_operating_point(args.checkpoint, point, record_only=args.record_only)
     except ForestLPRError as err:
         print(f'error: {err}', file=sys.stderr)
         return 1
     print(
-        f'{args.checkpoint}: policy.distance_threshold = {threshold:.4f} '
-        f'(max F1 {100 * point["f1"]:.2f} %, precision {100 * point["precision"]:.2f} %, '
+        f'{args.checkpoint}: policy.distance_threshold = {threshold:.4f}; max-F1 point '
+        f'{point["threshold"]:.4f} (max F1 {100 * point["f1"]:.2f} %, '
+        f'precision {100 * point["precision"]:.2f} %, '
         f'recall {100 * point["recall"]:.2f} %, {point["queries"]} queries)'
     )
     return 0
