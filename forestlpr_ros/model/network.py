@@ -347,6 +347,15 @@ def transform_images(
     return F.grid_sample(images, grid, mode='bilinear', padding_mode='zeros', align_corners=False)
 
 
+def move_images(images: torch.Tensor, dx: float, dy: float) -> torch.Tensor:
+    """``images`` (M, C, G, G) moved by ``(dx, dy)`` half image widths (x right, y down),
+    zeros coming in, clamped to [0, 1]."""
+    count = images.shape[0]
+    shift = torch.tensor([[dx, dy]], dtype=images.dtype, device=images.device).expand(count, 2)
+    angles = torch.zeros(count, dtype=images.dtype, device=images.device)
+    return transform_images(images, angles, shift).clamp(0.0, 1.0)
+
+
 class ShiftAveraged(nn.Module):
     """A descriptor averaged over translations: the normalised mean of ``model``'s unit
     descriptors of the BEVs moved by each of ``offsets`` (``transform_images`` units); a
@@ -360,11 +369,7 @@ class ShiftAveraged(nn.Module):
     def forward(self, slices: torch.Tensor) -> torch.Tensor:
         total = 0.0
         for dx, dy in self.offsets:
-            moved = slices
-            if (dx, dy) != (0.0, 0.0):
-                shift = torch.tensor([[dx, dy]], dtype=slices.dtype).expand(len(slices), 2)
-                angles = torch.zeros(len(slices), dtype=slices.dtype)
-                moved = transform_images(slices, angles, shift).clamp(0.0, 1.0)
+            moved = slices if (dx, dy) == (0.0, 0.0) else move_images(slices, dx, dy)
             total = total + F.normalize(self.model(moved).float(), dim=-1)
         return F.normalize(total, dim=-1)
 
@@ -551,14 +556,11 @@ class ForestLPR(nn.Module):
     def heading_copies(self, slices: torch.Tensor) -> torch.Tensor:
         """``(B, S, G, G)`` -> ``(Q B, S, G, G)``: the slices, then moved by + and - each of
         ``model.heading_shifts`` cells along x (the image rows), copy-major."""
-        batch, grid = slices.shape[0], slices.shape[-1]
-        zero = torch.zeros(batch, dtype=slices.dtype, device=slices.device)
+        half_width = slices.shape[-1] / 2.0
         copies = [slices]
         for cells in self.config.heading_shifts:
             for sign in (1.0, -1.0):
-                move = torch.zeros(batch, 2, dtype=slices.dtype, device=slices.device)
-                move[:, 1] = sign * cells / (grid / 2.0)
-                copies.append(transform_images(slices, zero, move).clamp(0.0, 1.0))
+                copies.append(move_images(slices, 0.0, sign * cells / half_width))
         return torch.cat(copies)
 
     def turned_phases(self, slices: torch.Tensor) -> torch.Tensor:

@@ -150,7 +150,7 @@ def distill(
     import torch.nn.functional as F
 
     from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
-    from forestlpr_ros.model.network import transform_images
+    from forestlpr_ros.model.network import move_images, transform_images
     from forestlpr_ros.training.augment import random_moves
     from forestlpr_ros.training.data import decode_bev
     from forestlpr_ros.training.heldout import cache_config, checkpoint_channels
@@ -256,10 +256,7 @@ def distill(
                 turned = transform_images(probe_images, angles).clamp(0.0, 1.0)
                 described.append(F.normalize(student(turned), dim=-1))
             if student_shift_m > 0:
-                moved = torch.zeros(len(probe_rows), 2)
-                moved[:, 0] = student_shift_m / half_width_m
-                zero = torch.zeros(len(probe_rows))
-                shifted = transform_images(probe_images, zero, moved).clamp(0.0, 1.0)
+                shifted = move_images(probe_images, student_shift_m / half_width_m, 0.0)
                 shifted = F.normalize(student(shifted), dim=-1)
         student.train()
         to_target = [float((d * probe_targets).sum(-1).mean()) for d in described]
