@@ -936,6 +936,18 @@ def test_whitening_turned_pairs_describe_the_turned_images():
         whitened_checkpoint('missing.pt', [], '', 'out.pt', yaw_weight=0.0)
 
 
+def test_random_moves_fill_the_disc_or_lie_along_the_heading():
+    from forestlpr_ros.training.augment import random_moves
+
+    anywhere = random_moves(np.random.default_rng(0), 2000, 2.0, 30.0)
+    ahead = random_moves(np.random.default_rng(0), 2000, 2.0, 30.0, along='heading')
+    assert anywhere.dtype == np.float32 and np.hypot(*anywhere.T).max() <= 2.0 / 30.0 + 1e-6
+    assert np.abs(anywhere[:, 0]).max() > 0.05 and np.abs(anywhere[:, 1]).max() > 0.05
+    assert np.all(ahead[:, 0] == 0.0)  # along the image rows only, ahead and behind
+    assert (ahead[:, 1] > 0).mean() > 0.4 and (ahead[:, 1] < 0).mean() > 0.4
+    np.testing.assert_allclose(np.abs(ahead[:, 1]), np.hypot(*anywhere.T), rtol=1e-6)
+
+
 def test_whitening_shifted_pairs_describe_the_moved_images():
     """``--shift-pairs``' copies: the images moved by whole cells give the descriptors of the
     images rolled by those cells (zeros coming in); a shift that is not positive is refused."""

@@ -30,12 +30,21 @@ from forestlpr_ros.training.config import TrainingConfig
 
 
 def random_moves(
-    rng: np.random.Generator, count: int, shift_m: float, half_width_m: float
+    rng: np.random.Generator,
+    count: int,
+    shift_m: float,
+    half_width_m: float,
+    along: str = 'any',
 ) -> np.ndarray:
     """(count, 2) float32 moves in ``transform_images`` units (half the BEV's width): each a
-    uniform draw over the disc of radius ``shift_m`` metres (radius first, then heading)."""
+    uniform draw over the disc of radius ``shift_m`` metres (radius first, then heading);
+    ``along='heading'``: the same lengths along the sensor's x axis (the image rows), ahead
+    or behind at random (one more draw)."""
     radius = shift_m * np.sqrt(rng.random(count)) / half_width_m
     heading = rng.uniform(-math.pi, math.pi, count)
+    if along == 'heading':
+        sign = np.where(rng.random(count) < 0.5, -1.0, 1.0)
+        return np.stack([np.zeros(count), sign * radius], axis=1).astype(np.float32)
     return np.stack([radius * np.cos(heading), radius * np.sin(heading)], axis=1).astype(
         np.float32
     )

@@ -143,7 +143,8 @@ def rebuilt(
     source: torch.nn.Module, model_config, num_slices: int, *, complete: bool = False
 ) -> torch.nn.Module:
     """``source``'s weights in a new network built with other model settings (phases,
-    whitening, canonical turn); ``complete`` refuses a target with weights left unset."""
+    whitening, canonical turn, heading shifts); ``complete`` refuses a target with weights
+    left unset."""
     from forestlpr_ros.model.network import build_model
 
     model = build_model(model_config, num_slices, seed=0)

@@ -197,10 +197,7 @@ def whitened_checkpoint(
     half_width = config.bev.size / 2.0
     for _ in range(shift_pairs):
         for sequence, plain in zip(sequences, described):
-            shifts = random_moves(rng, len(sequence), shift_m, half_width)
-            if shift_along == 'heading':  # the same lengths, along the image rows (x)
-                shifts = np.stack([np.zeros(len(shifts)), np.hypot(*shifts.T)], axis=1)
-                shifts[rng.random(len(shifts)) < 0.5, 1] *= -1.0
+            shifts = random_moves(rng, len(sequence), shift_m, half_width, along=shift_along)
             moved = describe_turned(
                 model, sequence.slices, channels, np.zeros(len(sequence)), shifts=shifts
             )
