@@ -976,13 +976,14 @@ def test_whitening_shifted_pairs_describe_the_moved_images():
 # distilling the yaw-averaged teacher into one pass
 
 
-def _polar_teacher(tmp_path):
+def _polar_teacher(tmp_path, **model_settings):
     from dataclasses import replace
 
     from forestlpr_ros.model.checkpoint import save_checkpoint
     from forestlpr_ros.model.network import build_model
 
-    config = ForestLPRConfig(model=replace(TINY_MODEL, stem='polar', pooling='rings'))
+    model_config = replace(TINY_MODEL, stem='polar', pooling='rings', **model_settings)
+    config = ForestLPRConfig(model=model_config)
     path = tmp_path / 'teacher.pt'
     model = build_model(config.model, 5, seed=3)
     with torch.no_grad():  # trained-looking attention bias, so that turns change the output
@@ -1125,6 +1126,54 @@ def test_distillation_in_the_whitened_space_keeps_the_whitening(tmp_path, sequen
     plain = _polar_teacher(tmp_path)
     with pytest.raises(BadCheckpoint, match='no whitening'):
         distill(plain, sequences[:1], tmp_path / 'x', shift_m=1.0, whitened=True)
+
+
+def test_a_student_of_fewer_blocks_keeps_their_weights_and_renumbers_the_levels() -> None:
+    from dataclasses import replace
+
+    from forestlpr_ros.model.network import build_model
+    from forestlpr_ros.training.distill import block_weights, kept_blocks
+    from forestlpr_ros.training.trainer import rebuilt
+
+    config = replace(TINY_MODEL, depth=4, levels=(2, 4))
+    teacher = build_model(config, 5, seed=3)
+    student_config = kept_blocks(config, (1, 2, 4))
+    assert student_config.depth == 3 and student_config.levels == (2, 3)
+    student = rebuilt(block_weights(teacher.state_dict(), (1, 2, 4)), student_config, 5)
+    torch.testing.assert_close(
+        student.backbone.blocks[2].mlp.fc1.weight, teacher.backbone.blocks[3].mlp.fc1.weight
+    )
+    torch.testing.assert_close(student.projection.weight, teacher.projection.weight)
+    assert len(block_weights(teacher.state_dict(), (1, 2, 4))) < len(teacher.state_dict())
+    refused = (((1, 3), 'leave out the levels'), ((2, 1, 4), 'increasing'), ((0, 4), 'in'))
+    for bad, match in refused:
+        with pytest.raises(BadDataset, match=match):
+            kept_blocks(config, bad)
+
+
+def test_a_mimicking_student_starts_at_the_teacher_on_its_own_turned_input(
+    tmp_path, sequences
+) -> None:
+    """``mimic``: the teacher describes the student's own (turned) input, so a student of all
+    the teacher's blocks starts at cosine 1 on every turned probe; with fewer blocks it does
+    not, and the saved student has the smaller depth."""
+    from forestlpr_ros.model.checkpoint import load_checkpoint
+    from forestlpr_ros.training.distill import distill
+
+    teacher_path = _polar_teacher(tmp_path, depth=3, levels=(1, 3))
+    common = dict(
+        phases=1, mimic=True, steps=1, batch_size=4, lr=1e-12, save_every=1, probe_every=1,
+        probe_count=4, log=lambda line: None,
+    )  # fmt: skip
+    whole = distill(teacher_path, sequences[:1], tmp_path / 'all', blocks=(1, 2, 3), **common)
+    assert whole['cos_to_teacher'] == pytest.approx(1.0, abs=1e-4)
+    fewer = distill(teacher_path, sequences[:1], tmp_path / 'fewer', blocks=(1, 3), **common)
+    assert fewer['cos_to_teacher'] < 0.99
+    student = load_checkpoint(tmp_path / 'fewer' / 'last.pt')
+    assert student.config.model.depth == 2 and student.config.model.levels == (1, 2)
+    assert student.metadata['distillation']['blocks'] == [1, 3]
+    with pytest.raises(BadDataset, match='no teacher shifts'):
+        distill(teacher_path, sequences[:1], tmp_path / 'x', shift_m=1.0, mimic=True)
 
 
 def test_distillation_resumes_exactly_and_refuses_bad_arguments(tmp_path, sequences) -> None:

@@ -27,6 +27,14 @@ the student keeps the same fixed whitening, so it is ready to use without a refi
 whitening stretches the directions that vary least between revisits, which are also those a
 small shift moves; an average taken before it loses most of its benefit after a refit.
 
+``--blocks 1,2,3,4,7,12`` makes the student smaller: the teacher's network with only those
+transformer blocks (1-based; every block of ``model.levels`` among them, the levels renumbered
+to their new places), so a pass costs about their share of the depth. ``--mimic`` has the
+teacher describe the student's own input each step (the same turn and move) instead of the
+plain BEV once: the student learns to stand in for the teacher on every input, including the
+moved copies ``model.heading_shifts`` averages, rather than an average over inputs. Together
+they compress the network; the teacher's whitening is kept with ``--whitened``.
+
     python -m forestlpr_ros.training.distill --checkpoint forestlpr_ros/weights/forestlpr_cpu.pt \\
         --dataset results/sim_data/train/venman_s101 ... --cache-dir results/sim_data/.bev_cache \\
         --out results/train/distill --phases 4 --steps 600 [--shift-m 1.0] [--resume]
@@ -69,6 +77,42 @@ def _networks(model_config, phases: int, whitened: bool):
     return teacher, dataclasses.replace(teacher, yaw_phases=1, heading_shifts=())
 
 
+def kept_blocks(model_config, blocks: tuple[int, ...]):
+    """``model_config`` with only the transformer ``blocks`` (1-based, increasing) of its
+    backbone; each of its ``levels`` must be kept and is renumbered to its new place."""
+    blocks = tuple(int(b) for b in blocks)
+    if (
+        not blocks
+        or list(blocks) != sorted(set(blocks))
+        or blocks[0] < 1
+        or blocks[-1] > model_config.depth
+    ):
+        raise BadDataset(
+            f'blocks must be increasing numbers in [1, {model_config.depth}], got {blocks!r}'
+        )
+    missing = [level for level in model_config.levels if level not in blocks]
+    if missing:
+        raise BadDataset(f'blocks {blocks!r} leave out the levels {missing!r}')
+    levels = tuple(blocks.index(level) + 1 for level in model_config.levels)
+    return dataclasses.replace(model_config, depth=len(blocks), levels=levels)
+
+
+def block_weights(state: dict, blocks: tuple[int, ...]) -> dict:
+    """A state dict with the backbone's ``blocks`` (1-based) renumbered 0, 1, ... and the
+    other blocks left out; every other entry as it is."""
+    prefix = 'backbone.blocks.'
+    renumbered = {f'{prefix}{block - 1}.': f'{prefix}{i}.' for i, block in enumerate(blocks)}
+    out = {}
+    for key, value in state.items():
+        if not key.startswith(prefix):
+            out[key] = value
+            continue
+        head = prefix + key[len(prefix) :].split('.', 1)[0] + '.'
+        if head in renumbered:
+            out[renumbered[head] + key[len(head) :]] = value
+    return out
+
+
 def shift_offsets(shift_m: float, bev_size_m: float) -> list[tuple[float, float]]:
     """The teacher's translations in ``transform_images`` units (half the BEV's width): none,
     then +-``shift_m`` along x and y (only the first when ``shift_m`` is 0)."""
@@ -103,6 +147,30 @@ def teacher_targets(
     return np.concatenate(out, axis=0)
 
 
+def _cached_targets(out, meta, build_teacher, offsets, images, channels, log) -> np.ndarray:
+    """The teacher's descriptors of the plain BEVs, read from ``out`` when its meta matches,
+    else computed (one pass over the cache) and written there."""
+    targets_path, meta_path = out / TARGETS_FILE, out / TARGETS_META
+    if meta_path.exists() and json.loads(meta_path.read_text()) == meta and targets_path.exists():
+        targets = np.load(targets_path, allow_pickle=False)
+        log(f'teacher targets: {targets.shape[0]} submaps read from {targets_path}')
+        return targets
+    count = sum(len(block) for block in images)
+    started, done = time.monotonic(), [0]
+
+    def progress(n: int) -> None:
+        done[0] += n
+        log(f'teacher: {done[0]}/{count} submaps, {time.monotonic() - started:.0f} s')
+
+    targets = teacher_targets(
+        shift_averaged(build_teacher(), offsets), images, channels, progress=progress
+    )
+    with atomic_open(targets_path) as handle:
+        np.save(handle, targets)
+    atomic_write_text(meta_path, json.dumps(meta))
+    return targets
+
+
 def learning_rate(step: int, steps: int, peak: float, warmup: int) -> float:
     """Linear warm-up over ``warmup`` steps, then a cosine decay to zero at ``steps``."""
     if step < warmup:
@@ -121,6 +189,8 @@ def distill(
     student_shift_m: float | None = None,
     canonical_yaw: int | None = None,
     whitened: bool = False,
+    blocks: tuple[int, ...] | None = None,
+    mimic: bool = False,
     steps: int = 600,
     batch_size: int = 16,
     lr: float = 5e-5,
@@ -160,10 +230,13 @@ def distill(
     out.mkdir(parents=True, exist_ok=True)
     loaded = load_checkpoint(checkpoint)
     config = loaded.config
-    if phases == 1 and shift_m == 0 and not config.model.heading_shifts:
+    if mimic and shift_m > 0:
+        raise BadDataset("--mimic describes the student's own input: no teacher shifts")
+    if phases == 1 and shift_m == 0 and not config.model.heading_shifts and not blocks:
         raise BadDataset(
             f'a teacher averages over at least 2 yaw phases, a shift > 0 m or its '
-            f'model.heading_shifts, got phases {phases!r}, shift_m {shift_m!r} and none'
+            f'model.heading_shifts, or teaches fewer blocks; got phases {phases!r}, '
+            f'shift_m {shift_m!r} and none'
         )
     if whitened and not config.model.whitening:
         raise BadCheckpoint(f'{checkpoint!r} has no whitening to distil in')
@@ -186,25 +259,20 @@ def distill(
         meta['whitened'] = True
     teacher_config, student_config = _networks(config.model, phases, whitened)
     offsets = shift_offsets(shift_m, config.bev.size)
-    targets_path, meta_path = out / TARGETS_FILE, out / TARGETS_META
-    if meta_path.exists() and json.loads(meta_path.read_text()) == meta and targets_path.exists():
-        targets = np.load(targets_path, allow_pickle=False)
-        log(f'teacher targets: {targets.shape[0]} submaps read from {targets_path}')
+    teacher = None
+    targets = None
+    if mimic:
+        teacher = rebuilt(loaded.model, teacher_config, config.bev.num_slices).eval()
     else:
-        teacher = rebuilt(loaded.model, teacher_config, config.bev.num_slices)
-        started, done = time.monotonic(), [0]
-
-        def progress(n: int) -> None:
-            done[0] += n
-            log(f'teacher: {done[0]}/{count} submaps, {time.monotonic() - started:.0f} s')
-
-        targets = teacher_targets(
-            shift_averaged(teacher, offsets), images, channels, progress=progress
+        targets = _cached_targets(
+            out,
+            meta,
+            lambda: rebuilt(loaded.model, teacher_config, config.bev.num_slices),
+            offsets,
+            images,
+            channels,
+            log,
         )
-        del teacher
-        with atomic_open(targets_path) as handle:
-            np.save(handle, targets)
-        atomic_write_text(meta_path, json.dumps(meta))
     starts = np.cumsum([0] + [len(block) for block in images])
 
     def batch_images(rows: np.ndarray) -> np.ndarray:
@@ -213,9 +281,17 @@ def distill(
             [decode_bev(images[b][r - starts[b], channels]) for b, r in zip(block, rows)]
         )
 
+    def teacher_of(inputs: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():  # not inference_mode: the targets enter the autograd graph
+            return F.normalize(teacher(inputs), dim=-1)
+
     if canonical_yaw is not None:
         student_config = dataclasses.replace(student_config, canonical_yaw=canonical_yaw)
-    student = rebuilt(loaded.model, student_config, config.bev.num_slices)
+    source = loaded.model
+    if blocks:
+        student_config = kept_blocks(student_config, blocks)
+        source = block_weights(loaded.model.state_dict(), tuple(blocks))
+    student = rebuilt(source, student_config, config.bev.num_slices)
     optimizer = torch.optim.AdamW(student.parameters(), lr=lr, weight_decay=weight_decay)
     start = 0
     state_path, student_path = out / STATE_FILE, out / STUDENT_FILE
@@ -235,6 +311,8 @@ def distill(
             'student_shift_m': student_shift_m,
             'canonical_yaw': student_config.canonical_yaw,
             'whitened': whitened,
+            'blocks': list(blocks) if blocks else None,
+            'mimic': mimic,
             'submaps': count,
             'batch_size': batch_size,
             'lr': lr,
@@ -245,21 +323,26 @@ def distill(
     probe_rng = np.random.default_rng([seed, 1_000_003])
     probe_rows = probe_rng.choice(count, size=min(probe_count, count), replace=False)
     probe_images = torch.from_numpy(batch_images(probe_rows))
-    probe_targets = torch.from_numpy(targets[probe_rows])
+    probe_inputs = [
+        transform_images(probe_images, torch.full((len(probe_rows),), math.radians(d))).clamp(
+            0.0, 1.0
+        )
+        for d in PROBE_DEGREES
+    ]
+    if mimic:  # the teacher's descriptor of each turned copy
+        probe_targets = [teacher_of(turned) for turned in probe_inputs]
+    else:
+        probe_targets = [torch.from_numpy(targets[probe_rows])] * len(probe_inputs)
 
     def probe() -> dict[str, float]:
         student.eval()
         with torch.inference_mode():
-            described = []
-            for degrees in PROBE_DEGREES:
-                angles = torch.full((len(probe_rows),), math.radians(degrees))
-                turned = transform_images(probe_images, angles).clamp(0.0, 1.0)
-                described.append(F.normalize(student(turned), dim=-1))
+            described = [F.normalize(student(turned), dim=-1) for turned in probe_inputs]
             if student_shift_m > 0:
                 shifted = move_images(probe_images, student_shift_m / half_width_m, 0.0)
                 shifted = F.normalize(student(shifted), dim=-1)
         student.train()
-        to_target = [float((d * probe_targets).sum(-1).mean()) for d in described]
+        to_target = [float((d * t).sum(-1).mean()) for d, t in zip(described, probe_targets)]
         to_plain = [float((d * described[0]).sum(-1).mean()) for d in described[1:]]
         scores = {
             'cos_to_teacher': float(np.mean(to_target)),
@@ -286,8 +369,9 @@ def distill(
         turned = transform_images(images_in, angles, moves).clamp(0.0, 1.0)
         for group in optimizer.param_groups:
             group['lr'] = learning_rate(step, steps, lr, warmup)
+        wanted = teacher_of(turned) if mimic else torch.from_numpy(targets[rows])
         descriptors = F.normalize(student(turned), dim=-1)
-        loss = (1.0 - (descriptors * torch.from_numpy(targets[rows])).sum(-1)).mean()
+        loss = (1.0 - (descriptors * wanted).sum(-1)).mean()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(student.parameters(), 1.0)
@@ -307,6 +391,15 @@ def distill(
                 torch.save({'optimizer': optimizer.state_dict(), 'step': done}, handle)
         log(json.dumps(summary))
     return summary
+
+
+def _block_list(text: str | None) -> tuple[int, ...] | None:
+    if not text:
+        return None
+    try:
+        return tuple(int(part) for part in text.split(','))
+    except ValueError:
+        raise BadDataset(f'--blocks takes comma-separated numbers, got {text!r}') from None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -337,6 +430,17 @@ def main(argv: list[str] | None = None) -> int:
         action='store_true',
         help="distil in the checkpoint's whitened space: teacher and student keep its "
         'whitening (no refit after)',
+    )
+    parser.add_argument(
+        '--blocks',
+        default=None,
+        metavar='I,J,...',
+        help="a smaller student: only these transformer blocks of the teacher's (1-based)",
+    )
+    parser.add_argument(
+        '--mimic',
+        action='store_true',
+        help="the teacher describes the student's own turned and moved input each step",
     )
     parser.add_argument('--steps', type=int, default=600)
     parser.add_argument('--batch-size', type=int, default=16)
@@ -379,6 +483,8 @@ def main(argv: list[str] | None = None) -> int:
             student_shift_m=args.student_shift_m,
             canonical_yaw=args.canonical_yaw,
             whitened=args.whitened,
+            blocks=_block_list(args.blocks),
+            mimic=args.mimic,
             steps=args.steps,
             batch_size=args.batch_size,
             lr=args.lr,
