@@ -432,6 +432,23 @@ def test_polar_image_rows_are_rings_and_a_turn_shifts_its_columns():
     torch.testing.assert_close(turned, torch.roll(polar, shift, dims=1), rtol=0, atol=1e-6)
 
 
+@pytest.mark.parametrize('variant', ['paper', 'concat'])
+def test_polar_images_are_sampled_before_the_input_layer_as_if_after_it(variant):
+    """The input layer is a per-pixel affine map and a polar sample a convex combination of
+    pixels: sampling the BEV first (one channel, a third of the work) gives the images of
+    sampling the input layer's three channels."""
+    model = build_model(tiny(variant, stem='polar'), num_slices=5, seed=0).eval()
+    with torch.no_grad():
+        model.input_layer.weight.normal_(0.0, 1.0)
+        model.input_layer.bias.normal_(0.0, 1.0)
+        slices = bev_batch(2, 5, 32)
+        images = model.images(slices)
+        flat = slices if variant == 'concat' else slices.reshape(10, 1, 32, 32)
+        after = model.backbone.patch_embed.proj.polar(model.input_layer(flat))
+    assert images.shape == after.shape == (len(flat), 3, 32, 32)
+    torch.testing.assert_close(images, after, rtol=0, atol=1e-5)
+
+
 def test_polar_stem_samples_every_cell_of_the_outer_ring():
     """Averaging several samples per bearing: no cell falls between two columns."""
     from forestlpr_ros.model.network import PolarStem

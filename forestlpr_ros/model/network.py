@@ -269,7 +269,12 @@ def circular_token_indices(
 
 
 class PolarStem(nn.Module):
-    """``(M, 3, G, G)`` Cartesian images -> ``(M, C, G / p, G / p)`` ring x sector tokens.
+    """``(M, 3, G, G)`` polar images -> ``(M, C, G / p, G / p)`` ring x sector tokens.
+
+    :meth:`polar` resamples the Cartesian BEV; :meth:`ForestLPR.images` runs it before the
+    input layer, on one channel instead of three: the input layer is a per-pixel affine map
+    and each polar sample a convex combination of pixels, so the order does not change the
+    result (to rounding) and the sampling costs a third.
 
     The polar image has ``G`` rings (rows) and ``G`` bearings (columns) over the disc of the
     grid's inscribed circle (the corners are dropped, as Scan Context drops them). Each
@@ -304,8 +309,8 @@ class PolarStem(nn.Module):
         )
         return F.avg_pool2d(samples, (1, self.supersample)) if self.supersample > 1 else samples
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        return self.proj(self.polar(images)) + self.ring_pos_embed.to(images.dtype)
+    def forward(self, polar_images: torch.Tensor) -> torch.Tensor:
+        return self.proj(polar_images) + self.ring_pos_embed.to(polar_images.dtype)
 
 
 class CircularAzimuthBias(nn.Module):
@@ -466,7 +471,8 @@ class ForestLPR(nn.Module):
             )
 
     def images(self, slices: torch.Tensor) -> torch.Tensor:
-        """The backbone's input images ``(B * S', 3, image_size, image_size)``."""
+        """The backbone's input images ``(B * S', 3, image_size, image_size)`` (polar ones for
+        the polar stem, see :class:`PolarStem`)."""
         batch, count, height, width = slices.shape
         if self.variant == 'single':
             images = slices if count == 1 else merge_slices(slices)
@@ -477,6 +483,8 @@ class ForestLPR(nn.Module):
         size = self.config.image_size
         if (height, width) != (size, size):
             images = F.interpolate(images, size=(size, size), mode='bilinear', align_corners=False)
+        if self.config.stem == 'polar':
+            images = self.backbone.patch_embed.proj.polar(images)
         return self.input_layer(images)
 
     def tokens(self, images: torch.Tensor) -> torch.Tensor:
