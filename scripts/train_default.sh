@@ -13,6 +13,7 @@
 #   scripts/train_default.sh campaign   # the campaign recipe on every finished world (--resume)
 #   scripts/train_default.sh whiten     # fit the campaign checkpoint's descriptor whitening
 #   scripts/train_default.sh distill    # teach one pass the yaw-averaged descriptor, whiten it
+#   scripts/train_default.sh compress   # the shipped weights: 6 of its 12 blocks, 3 passes
 #
 # Sized for a 2-core CPU. Measured 2026-12-15 (the ablation run, same recipe, beside an
 # evaluation): simulating the train, validation and evaluation worlds 7 min (two processes),
@@ -235,6 +236,40 @@ distill() {
   fi
 }
 
+# The shipped weights since session 10 (forestlpr_ros.training.distill --blocks --mimic): the
+# session-8 weights (COMPRESS_TEACHER, read from git when unset) compressed to the transformer
+# blocks COMPRESS_BLOCKS of their 12, the teacher describing the student's own turned and
+# moved input each step, in its whitened space (the whitening kept), on the 24 training
+# worlds of seeds 101-106; then model.heading_shifts [2.0] turned on (the descriptor averaged
+# over the BEV and its copies moved 1 m ahead and behind; three passes of the half-depth
+# network cost about what one of the teacher's did): $COMPRESS_OUT/shipped.pt. Measured
+# 2026-12-17: ~1.3 s per step alone on the 2-core Skylake (1.9-2.1 beside evaluations).
+COMPRESS_TEACHER=${COMPRESS_TEACHER:-}
+COMPRESS_TEACHER_COMMIT=${COMPRESS_TEACHER_COMMIT:-0367ceb}
+COMPRESS_SEEDS=${COMPRESS_SEEDS:-"101 102 103 104 105 106"}
+COMPRESS_BLOCKS=${COMPRESS_BLOCKS:-1,2,3,4,7,12}
+COMPRESS_STEPS=${COMPRESS_STEPS:-1500}
+COMPRESS_OUT=${COMPRESS_OUT:-$RUNS/compress}
+
+compress() {
+  mkdir -p "$COMPRESS_OUT"
+  local teacher=$COMPRESS_TEACHER
+  if [ -z "$teacher" ]; then
+    teacher=$COMPRESS_OUT/teacher.pt
+    git show "$COMPRESS_TEACHER_COMMIT:forestlpr_ros/weights/forestlpr_cpu.pt" > "$teacher"
+  fi
+  local worlds=()
+  for seed in $COMPRESS_SEEDS; do
+    for preset in $PRESETS; do worlds+=(--dataset "$DATA/train/${preset}_s$seed"); done
+  done
+  $NICE $PY -m forestlpr_ros.training.distill --checkpoint "$teacher" "${worlds[@]}" \
+    --cache-dir "$CACHE" --out "$COMPRESS_OUT" --phases 1 --whitened --mimic \
+    --blocks "$COMPRESS_BLOCKS" --student-shift-m 1.5 --steps "$COMPRESS_STEPS" \
+    --batch-size 16 --lr 1e-4 --threads "${CAMPAIGN_THREADS:-2}" --resume
+  $PY -m forestlpr_ros.training.settings --checkpoint "$COMPRESS_OUT/last.pt" \
+    --set 'heading_shifts=[2.0]' --out "$COMPRESS_OUT/shipped.pt"
+}
+
 train() {
   # shellcheck disable=SC2046
   $FL train $(train_args) --cache-dir "$CACHE" --out "$RUNS/cpu" --preset cpu \
@@ -296,6 +331,7 @@ case "$STEP" in
   campaign) campaign ;;
   whiten) whiten ;;
   distill) distill ;;
+  compress) compress ;;
   all) data; train; evaluate; ablation ;;
-  *) echo "usage: $0 [all|data|train|evaluate|ablation|levers|worlds|campaign|whiten|distill]" >&2; exit 2 ;;
+  *) echo "usage: $0 [all|data|train|evaluate|ablation|levers|worlds|campaign|whiten|distill|compress]" >&2; exit 2 ;;
 esac
