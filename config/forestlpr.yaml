@@ -46,20 +46,21 @@ model:
   image_size: 120
   patch_size: 10
   embed_dim: 192
-  depth: 12
+  depth: 4
   num_heads: 3
   mlp_ratio: 4.0
   levels:
   - 2
-  - 7
-  - 12
+  - 3
+  - 4
   output_dim: 512
   pooling: rings
   gem_p: 3.0
   whitening: true
   yaw_phases: 1
   canonical_yaw: 0
-  heading_shifts: []
+  heading_shifts:
+  - 2.0
 database:
   index: flat
   hnsw_m: 32
