@@ -13,7 +13,7 @@
 #   scripts/train_default.sh campaign   # the campaign recipe on every finished world (--resume)
 #   scripts/train_default.sh whiten     # fit the campaign checkpoint's descriptor whitening
 #   scripts/train_default.sh distill    # teach one pass the yaw-averaged descriptor, whiten it
-#   scripts/train_default.sh compress   # the shipped weights: 6 of its 12 blocks, 3 passes
+#   scripts/train_default.sh compress   # the shipped weights: 4 of the 12 blocks, 3 passes
 #
 # Sized for a 2-core CPU. Measured 2026-12-15 (the ablation run, same recipe, beside an
 # evaluation): simulating the train, validation and evaluation worlds 7 min (two processes),
@@ -241,14 +241,15 @@ distill() {
 # blocks COMPRESS_BLOCKS of their 12, the teacher describing the student's own turned and
 # moved input each step, in its whitened space (the whitening kept), on the 24 training
 # worlds of seeds 101-106; then model.heading_shifts [2.0] turned on (the descriptor averaged
-# over the BEV and its copies moved 1 m ahead and behind; three passes of the half-depth
+# over the BEV and its copies moved 1 m ahead and behind; three passes of the 4-block
 # network cost about what one of the teacher's did): $COMPRESS_OUT/shipped.pt. Measured
-# 2026-12-17: ~1.3 s per step alone on the 2-core Skylake (1.9-2.1 beside evaluations).
+# 2026-12-17 on the 2-core Skylake: 1.0-1.2 s per step alone (24 min for 1200 steps; 1.3-1.9
+# beside evaluations); the 6-block variant (COMPRESS_BLOCKS=1,2,3,4,7,12) 1.2-1.3 s.
 COMPRESS_TEACHER=${COMPRESS_TEACHER:-}
 COMPRESS_TEACHER_COMMIT=${COMPRESS_TEACHER_COMMIT:-0367ceb}
 COMPRESS_SEEDS=${COMPRESS_SEEDS:-"101 102 103 104 105 106"}
-COMPRESS_BLOCKS=${COMPRESS_BLOCKS:-1,2,3,4,7,12}
-COMPRESS_STEPS=${COMPRESS_STEPS:-1500}
+COMPRESS_BLOCKS=${COMPRESS_BLOCKS:-1,2,7,12}
+COMPRESS_STEPS=${COMPRESS_STEPS:-1200}
 COMPRESS_OUT=${COMPRESS_OUT:-$RUNS/compress}
 
 compress() {
