@@ -40,6 +40,11 @@ What ``cpu`` changes and why:
 - **D = 512**: the paper compresses 9C = 3456 -> 1024 (3.4x); 9C = 1728 -> 512 keeps that
   ratio and halves the database and the search cost.
 
+The shipped weights are this preset trained, then compressed to 4 of its 12 blocks (1, 2,
+7, 12; levels renumbered 2, 3, 4) by :mod:`forestlpr_ros.training.distill` ``--blocks
+--mimic`` and run with ``model.heading_shifts`` (three passes of the 4-block network cost
+about one of the 12-block one); their configuration is the checkpoint's own.
+
 The ``cpu`` preset needs bf16 (AMX / AVX512-BF16, chosen automatically by
 :class:`forestlpr_ros.model.inference.DescriptorExtractor`) for the <= 50 ms target; in
 fp32 it takes 49-54 ms on the same machine. A process holding it (Python, torch, timm,
