@@ -1174,6 +1174,12 @@ def test_a_mimicking_student_starts_at_the_teacher_on_its_own_turned_input(
     assert student.metadata['distillation']['blocks'] == [1, 3]
     with pytest.raises(BadDataset, match='no teacher shifts'):
         distill(teacher_path, sequences[:1], tmp_path / 'x', shift_m=1.0, mimic=True)
+    from forestlpr_ros.training.settings import with_model_settings
+
+    shifted = tmp_path / 'shifted.pt'
+    with_model_settings(teacher_path, {'heading_shifts': [2.0]}, shifted)
+    with pytest.raises(BadDataset, match='no teacher shifts'):
+        distill(shifted, sequences[:1], tmp_path / 'x', blocks=(1, 3), mimic=True)
 
 
 def test_distillation_resumes_exactly_and_refuses_bad_arguments(tmp_path, sequences) -> None:

@@ -230,8 +230,11 @@ def distill(
     out.mkdir(parents=True, exist_ok=True)
     loaded = load_checkpoint(checkpoint)
     config = loaded.config
-    if mimic and shift_m > 0:
-        raise BadDataset("--mimic describes the student's own input: no teacher shifts")
+    if mimic and (shift_m > 0 or config.model.heading_shifts):
+        raise BadDataset(
+            "--mimic teaches the teacher's one pass on the student's own input: no teacher "
+            'shifts (--shift-m or model.heading_shifts)'
+        )
     if phases == 1 and shift_m == 0 and not config.model.heading_shifts and not blocks:
         raise BadDataset(
             f'a teacher averages over at least 2 yaw phases, a shift > 0 m or its '
