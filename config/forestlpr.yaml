@@ -59,6 +59,7 @@ model:
   whitening: true
   yaw_phases: 1
   canonical_yaw: 0
+  heading_centre: true
   heading_shifts:
   - 2.0
 database:

@@ -203,6 +203,8 @@ class ModelConfig:
     +- each value along the sensor's x axis (1 + 2 n passes, one batch): a revisit's nearest
     submap lies up to half a keyframe spacing ahead or behind along the path, which moves the
     polar image's centre (and the descriptor) more than anything else between two visits.
+    ``heading_centre`` false leaves the unmoved BEV out of that mean (2 n passes): copies
+    spread along the path then sample it evenly without weighting its middle twice.
     """
 
     WHERE: ClassVar[str] = 'model'
@@ -241,6 +243,9 @@ class ModelConfig:
     heading_shifts: tuple[float, ...] = setting(
         (), '', 'descriptors averaged over the BEV moved by +- each (cells) along the heading'
     )
+    heading_centre: bool = setting(
+        True, '', 'with heading_shifts: the unmoved BEV is one of the averaged copies'
+    )
 
     def __post_init__(self) -> None:
         self.levels = tuple(self.levels)
@@ -249,6 +254,10 @@ class ModelConfig:
         require(
             all(0.0 < v <= 64.0 for v in self.heading_shifts),
             f'model.heading_shifts must be BEV cells in (0, 64], got {self.heading_shifts!r}',
+        )
+        require(
+            self.heading_centre or bool(self.heading_shifts),
+            'model.heading_centre false needs model.heading_shifts (no copy would be left)',
         )
         require(
             self.image_size % self.patch_size == 0,

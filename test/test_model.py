@@ -388,7 +388,7 @@ def test_canonical_yaw_turns_views_from_any_heading_to_the_same_phase():
 def test_heading_shifts_average_the_whitened_descriptors_of_moved_copies():
     """``model.heading_shifts`` (cells): the mean of the whitened unit descriptors of the BEV
     and of its copies moved by +- each value along the rows (the sensor's x axis), with the
-    yaw phases averaged inside each copy first."""
+    yaw phases averaged inside each copy first; ``heading_centre`` false leaves the BEV out."""
     from forestlpr_ros.model.network import transform_images
     from forestlpr_ros.training.trainer import transfer_weights
 
@@ -396,24 +396,35 @@ def test_heading_shifts_average_the_whitened_descriptors_of_moved_copies():
     common = dict(stem='polar', pooling='rings', whitening=True, yaw_phases=2)
     plain = build_model(tiny('single', **common), 5, seed=0)
     shifted = build_model(tiny('single', heading_shifts=(2.0, 3.5), **common), 5, seed=1)
+    spread_config = tiny('single', heading_shifts=(2.0, 3.5), heading_centre=False, **common)
+    spread = build_model(spread_config, 5, seed=2)
     plain.eval()
     shifted.eval()
+    spread.eval()
     with torch.no_grad():
         plain.azimuth_bias.azimuth.normal_(0.0, 1.0)
         plain.whitening_matrix.add_(0.1 * torch.randn(16, 16))
         transfer_weights(plain, shifted)
-        total = plain(slices)
+        transfer_weights(plain, spread)
+        moved_total = torch.zeros(3, 16)
         for cells in (2.0, 3.5):
             for sign in (1.0, -1.0):
                 move = torch.zeros(3, 2)
                 move[:, 1] = sign * cells / 16.0
                 moved = transform_images(slices, torch.zeros(3), move).clamp(0.0, 1.0)
-                total = total + plain(moved)
-        torch.testing.assert_close(shifted(slices), F.normalize(total, dim=-1), rtol=0, atol=1e-5)
+                moved_total = moved_total + plain(moved)
+        expected = F.normalize(plain(slices) + moved_total, dim=-1)
+        torch.testing.assert_close(shifted(slices), expected, rtol=0, atol=1e-5)
         assert (shifted(slices) - plain(slices)).abs().max() > 1e-3
+        # heading_centre false: the moved copies only
+        expected = F.normalize(moved_total, dim=-1)
+        torch.testing.assert_close(spread(slices), expected, rtol=0, atol=1e-5)
+        assert (spread(slices) - shifted(slices)).abs().max() > 1e-3
     for bad in ((0.0,), (-1.0,), (65.0,)):
         with pytest.raises(BadConfig, match='heading_shifts'):
             tiny(heading_shifts=bad)
+    with pytest.raises(BadConfig, match='heading_centre'):
+        tiny(heading_centre=False)
 
 
 def test_polar_image_rows_are_rings_and_a_turn_shifts_its_columns():

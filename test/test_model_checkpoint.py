@@ -87,16 +87,19 @@ def test_identity_depends_on_config_and_weights(config):
 
 
 def test_a_later_setting_at_its_neutral_value_keeps_the_identity_of_saved_maps(config):
-    """``model.heading_shifts`` came after databases were saved: while empty, the identity is
-    the one computed without it (those maps keep loading); set, the descriptor differs."""
+    """``model.heading_shifts`` and ``heading_centre`` came after databases were saved: at
+    their neutral values the identity is the one computed without them (those maps keep
+    loading); set, the descriptor differs."""
     from forestlpr_ros.config import config_hash, to_dict
 
     model = build_model(config.model, 5, seed=0)
     sections = [to_dict(config.preprocess), to_dict(config.bev), to_dict(config.model)]
-    del sections[2]['heading_shifts']
+    del sections[2]['heading_shifts'], sections[2]['heading_centre']
     assert descriptor_identity(config).split('-')[0] == config_hash(*sections)
     shifted = with_overrides(config, {'model.heading_shifts': [2.0]})
     assert descriptor_identity(shifted, model) != descriptor_identity(config, model)
+    spread = with_overrides(shifted, {'model.heading_centre': False})
+    assert descriptor_identity(spread, model) != descriptor_identity(shifted, model)
 
 
 def test_truncated_and_garbage_files_are_rejected(saved, tmp_path):

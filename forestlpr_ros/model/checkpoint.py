@@ -44,7 +44,7 @@ DESCRIPTOR_SECTIONS = ('preprocess', 'bev', 'model')
 DIGEST_CHARS = 16
 #: Model settings added after databases were saved, left out of the descriptor identity while
 #: at these values (where the descriptor is what it was before they existed).
-LATER_MODEL_SETTINGS: dict[str, Any] = {'heading_shifts': []}
+LATER_MODEL_SETTINGS: dict[str, Any] = {'heading_shifts': [], 'heading_centre': True}
 
 
 def weights_digest(weights: nn.Module | dict[str, torch.Tensor]) -> str:

@@ -563,9 +563,10 @@ class ForestLPR(nn.Module):
 
     def heading_copies(self, slices: torch.Tensor) -> torch.Tensor:
         """``(B, S, G, G)`` -> ``(Q B, S, G, G)``: the slices, then moved by + and - each of
-        ``model.heading_shifts`` cells along x (the image rows), copy-major."""
+        ``model.heading_shifts`` cells along x (the image rows), copy-major; without the
+        unmoved slices when ``model.heading_centre`` is false."""
         half_width = slices.shape[-1] / 2.0
-        copies = [slices]
+        copies = [slices] if self.config.heading_centre else []
         for cells in self.config.heading_shifts:
             for sign in (1.0, -1.0):
                 copies.append(move_images(slices, 0.0, sign * cells / half_width))

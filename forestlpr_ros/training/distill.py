@@ -74,7 +74,9 @@ def _networks(model_config, phases: int, whitened: bool):
     checkpoint's ``model.heading_shifts`` (its average), the student runs one pass."""
     keep = model_config.whitening and whitened
     teacher = dataclasses.replace(model_config, whitening=keep, yaw_phases=phases)
-    return teacher, dataclasses.replace(teacher, yaw_phases=1, heading_shifts=())
+    return teacher, dataclasses.replace(
+        teacher, yaw_phases=1, heading_shifts=(), heading_centre=True
+    )
 
 
 def kept_blocks(model_config, blocks: tuple[int, ...]):

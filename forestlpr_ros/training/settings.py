@@ -3,7 +3,8 @@
 
 These settings only decide which copies of a BEV the network reads and how their descriptors
 are combined, so trained weights serve any of them; what changes is the descriptor (and its
-cost: ``heading_shifts`` of n values and P yaw phases cost (1 + 2 n) P passes). The result
+cost: ``heading_shifts`` of n values and P yaw phases cost (1 + 2 n) P passes, 2 n P without
+``heading_centre``). The result
 keeps the source's metadata and records the change and the source's weights digest under
 ``model_settings``.
 
@@ -22,7 +23,7 @@ from typing import Any
 
 from forestlpr_ros.errors import BadConfig, ForestLPRError
 
-TEST_TIME_SETTINGS = ('canonical_yaw', 'heading_shifts', 'yaw_phases')
+TEST_TIME_SETTINGS = ('canonical_yaw', 'heading_centre', 'heading_shifts', 'yaw_phases')
 
 
 def with_model_settings(checkpoint: str | Path, changes: dict[str, Any], out: str | Path) -> str:

@@ -122,7 +122,7 @@ def fit_configs(model_config, phases: int):
     single passes) and the result's (whitened, the same phases, the source's heading
     shifts, averaged after the whitening of each pass)."""
     describing = dataclasses.replace(
-        model_config, whitening=False, yaw_phases=phases, heading_shifts=()
+        model_config, whitening=False, yaw_phases=phases, heading_shifts=(), heading_centre=True
     )
     return describing, dataclasses.replace(model_config, whitening=True, yaw_phases=phases)
 
