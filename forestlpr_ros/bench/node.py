@@ -208,7 +208,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             sustained = len(done) / (last - burst_start) if done and last > burst_start else 0.0
             rss = _peak_rss_mb(node_process.pid)
             time.sleep(1.5)  # one more diagnostics message with the final per-stage numbers
-            stages = _stage_medians(diagnostics)
+            stages = _stage_percentiles(diagnostics, 'p50')
+            stages_p95 = _stage_percentiles(diagnostics, 'p95')
     finally:
         node_process.stop()
         node.destroy_node()
@@ -230,6 +231,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         'burst_results': len(done),
         'burst_published': args.burst,
         'stage_ms_p50': stages,
+        'stage_ms_p95': stages_p95,
         'startup_s': round(startup_s, 2),
         'database_size': database_size,
         'mapclosures_ms_p50': None if mapclosures_ms is None else round(mapclosures_ms, 1),
@@ -288,20 +290,22 @@ def _logged_path(log: str) -> str | None:
     return None
 
 
-def _stage_medians(diagnostics: list[Any]) -> dict[str, float]:
-    """Per-stage p50 (ms) over the node's recent submaps, from its last diagnostics."""
+def _stage_percentiles(diagnostics: list[Any], which: str = 'p50') -> dict[str, float]:
+    """Per-stage ``which`` ('p50' or 'p95', ms) over the node's recent submaps, from its last
+    diagnostics."""
     if not diagnostics:
         return {}
     values = {kv.key: kv.value for kv in diagnostics[-1].status[0].values}
+    suffix = f'.{which}'
     out = {}
     for key, value in values.items():
-        if key.startswith('latency_ms.') and key.endswith('.p50'):
+        if key.startswith('latency_ms.') and key.endswith(suffix):
             try:
                 number = float(value)
             except ValueError:
                 continue
             if math.isfinite(number):
-                out[key[len('latency_ms.') : -len('.p50')]] = round(number, 1)
+                out[key[len('latency_ms.') : -len(suffix)]] = round(number, 1)
     return out
 
 
@@ -318,6 +322,7 @@ def format_result(result: dict[str, Any]) -> str:
         f'(ours {result["ratio_to_mapclosures"]}x of it)\n'
         f'  inference path: {result["inference_path"]}; CPU {result["cpu_model"]}\n'
         f'  node stages p50 (ms): {result["stage_ms_p50"]}\n'
+        f'  node stages p95 (ms): {result.get("stage_ms_p95", {})}\n'
         f'  {result["cpu_count"]} CPUs, load average {result["load_avg_1min"]}\n'
         f'  targets (cpu preset): p50 <= 0.5 x MapClosures, p95 <= 300 ms, sustained >= 2 Hz, '
         f'RSS <= 1024 MiB'
