@@ -16,6 +16,7 @@ from forestlpr_ros.model.inference import (
     native_bf16,
     rotate_slices,
     rotation_consistency,
+    smooth_activations,
     synthetic_slices,
 )
 from forestlpr_ros.model.network import build_model
@@ -96,14 +97,51 @@ def test_int8_paths_quantise_only_the_chosen_layers(path):
     fast = extractor(path)
     assert fast.precision == path and fast.paths_ms == {}
     quantised = {n for n, m in fast.model.named_modules() if 'quantized' in type(m).__module__}
-    assert quantised and all(
-        '.mlp.' in n or (path == 'int8' and 'attn.qkv' in n) for n in quantised
-    )
+    expected = {f'backbone.blocks.{b}.mlp.fc1' for b in range(3)} | {
+        f'backbone.blocks.{b}.mlp.fc2'
+        for b in (1, 2)  # the later half: GELU inputs
+    }
+    if path == 'int8':
+        expected |= {f'backbone.blocks.{b}.attn.qkv' for b in range(3)}
+    assert {n.removesuffix('._packed_params') for n in quantised} == expected
     assert type(fast.model.projection).__module__.startswith('torch.nn.modules')
     stack = np.stack([synthetic_slices(5, 120, seed=s) for s in range(3)])
     a, b = reference.describe_batch(stack), fast.describe_batch(stack)
     np.testing.assert_allclose(np.linalg.norm(b, axis=1), 1.0, rtol=1e-5)
     assert np.min(np.sum(a * b, axis=1)) >= 0.99
+
+
+def test_smoothing_moves_the_activation_range_into_the_weights_and_keeps_the_function():
+    """Before int8, each qkv / fc1 input channel is divided inside the LayerNorm by
+    sqrt(max|x| / max|W|) and its weight column multiplied by it: the same fp32 function, and
+    (alpha 0.5) every channel's activation range equals its weight range afterwards."""
+    model = build_model(TINY, 5, seed=0).eval()
+    with torch.no_grad():  # channels of very different ranges, as trained LayerNorms have
+        for block in model.backbone.blocks:
+            for norm in (block.norm1, block.norm2):
+                norm.weight.mul_(torch.logspace(-1, 1, norm.weight.numel()))
+    inputs = torch.from_numpy(np.stack([synthetic_slices(5, 40, seed=s) for s in range(4)]))
+    smoothed = smooth_activations(model, inputs)
+    with torch.inference_mode():
+        torch.testing.assert_close(smoothed(inputs), model(inputs), rtol=0, atol=2e-5)
+    ranges = {}
+
+    def record(module, args, _output):
+        ranges[module] = args[0].abs().reshape(-1, args[0].shape[-1]).amax(dim=0)
+
+    layers = [b.attn.qkv for b in smoothed.backbone.blocks] + [
+        b.mlp.fc1 for b in smoothed.backbone.blocks
+    ]
+    hooks = [layer.register_forward_hook(record) for layer in layers]
+    with torch.inference_mode():
+        smoothed(inputs)
+    for hook in hooks:
+        hook.remove()
+    for layer in layers:
+        weight_range = layer.weight.abs().amax(dim=0)
+        torch.testing.assert_close(ranges[layer], weight_range, rtol=1e-3, atol=0)
+    before = model.backbone.blocks[0].norm1.weight
+    assert not torch.allclose(smoothed.backbone.blocks[0].norm1.weight, before)
 
 
 def test_bad_inputs_are_rejected():

@@ -8,8 +8,10 @@ path of the CPU it runs on, chosen at construction by measurement:
 ``bf16``      a bfloat16 copy of the weights; tried only where oneDNN reports native bf16
               (AMX or AVX512-BF16): there it is ~2x faster, elsewhere ~2x *slower*;
 ``int8``      dynamic int8 quantisation (per-channel weights) of the transformer blocks'
-              MLP and qkv Linear layers, activations quantised per call; the attention
-              output projection and the head stay fp32 (quantising those costs cosine);
+              qkv and MLP Linear layers (:func:`int8_layers`), activations quantised per
+              call, after their input range was moved into the weights
+              (:func:`smooth_activations`); the attention output projection and the head
+              stay fp32 (quantising those costs cosine);
 ``int8_mlp``  the same for the MLP layers only (more accurate, less fast; tried only
               where ``int8`` falls below ``MIN_COSINE``);
 ``<path>_frozen``  fp32, bf16 or int8 traced and frozen by TorchScript for the node's
@@ -27,7 +29,12 @@ preset, batch 1, 2 threads, other jobs stopped, ``forestlpr bench model --json``
 native bf16, bf16_frozen 27 ms against fp32 eager 61 ms; with oneDNN limited to AVX512-VNNI
 (``ONEDNN_MAX_CPU_ISA=AVX512_CORE_VNNI``, a CPU without bf16), int8_frozen 42-50 ms
 against fp32 eager 66-82 ms (1.6x; cosine 0.9999 on the probes), eager int8 44-62 ms.
-Quantising the attention projection too costs cosine (0.9987, refused). Tried and not kept:
+Quantising the attention projection too costs cosine (0.9987, refused). On an ``AMD EPYC``
+(Zen 3: AVX2, no AVX-512, no native bf16; the shipped 3-pass weights, 2 threads) the int8
+path's probe cosine was 0.99877 with every qkv and MLP layer quantised as they were
+(refused), 0.99914 after the smoothing, 0.99954 with the first half's fc2 left in fp32 (the
+path now); int8_frozen 15.4 / 17.3 ms against fp32 eager 20.9 / 22.3 ms (two runs of the
+benchmark). Tried and not kept:
 ``torch.compile`` (34 s compile for no gain), ONNX Runtime (a large extra dependency), the
 oneDNN quantised engine (no faster than fbgemm without AMX).
 
@@ -294,18 +301,110 @@ def build_path(model: ForestLPR, path: str, grid: int | None = None) -> torch.nn
 
         from torch.ao import quantization
 
-        wanted = ('.mlp.',) if path == 'int8_mlp' else ('.mlp.', '.attn.qkv')
-        layers = {
-            name: quantization.per_channel_dynamic_qconfig
-            for name, module in model.named_modules()
-            if isinstance(module, torch.nn.Linear) and any(part in name for part in wanted)
-        }
+        layers = dict.fromkeys(int8_layers(model, path), quantization.per_channel_dynamic_qconfig)
+        size = model.config.image_size  # the same scales whatever the BEV grid
+        calibration = torch.from_numpy(
+            np.stack(
+                [
+                    synthetic_slices(model.num_slices, size, seed=CALIBRATION_SEED + k)
+                    for k in range(CALIBRATION_INPUTS)
+                ]
+            )
+        )
+        smoothed = smooth_activations(model, calibration)
         with warnings.catch_warnings():
             warnings.simplefilter('ignore')  # torch.ao.quantization's deprecation notice
-            return quantization.quantize_dynamic(copy.deepcopy(model), layers, dtype=torch.qint8)
+            return quantization.quantize_dynamic(smoothed, layers, dtype=torch.qint8)
     if path == 'fp32':
         return model
     raise BadConfig(f'unknown inference path {path!r}')
+
+
+def int8_layers(model: ForestLPR, path: str) -> list[str]:
+    """Names of the Linear layers the ``int8`` / ``int8_mlp`` path quantises: in every
+    transformer block fc1 (and qkv for ``int8``), and fc2 in the later half of the blocks.
+
+    fc1 and qkv read a LayerNorm's output, whose range :func:`smooth_activations` moves into
+    the weights; fc2 reads a GELU's, which nothing can absorb, and its per-tensor error is
+    largest in the first blocks (shipped weights, AMD EPYC: 2.1e-4 of cosine for block 1's
+    fc2, 0.5e-4 for block 4's). With every fc2 quantised the descriptors of simulated BEVs
+    had mean cosine 0.99881 to fp32 on the fresh worlds; with the later half 0.99934.
+    """
+    blocks = len(model.backbone.blocks)
+    names = []
+    for name, module in model.named_modules():
+        if not isinstance(module, torch.nn.Linear) or not name.startswith('backbone.blocks.'):
+            continue
+        index = int(name.split('.')[2])
+        if (
+            name.endswith('.mlp.fc1')
+            or (name.endswith('.attn.qkv') and path == 'int8')
+            or (name.endswith('.mlp.fc2') and index >= blocks // 2)
+        ):
+            names.append(name)
+    return names
+
+
+#: SmoothQuant's migration strength: 0 leaves the activations as they are, 1 moves all of
+#: their range into the weights.
+SMOOTHING_ALPHA = 0.5
+#: Synthetic inputs whose activations set the smoothing scales (seeds apart from the probes').
+CALIBRATION_INPUTS = 8
+CALIBRATION_SEED = 100
+
+
+def smooth_activations(
+    model: ForestLPR, calibration: torch.Tensor, alpha: float = SMOOTHING_ALPHA
+) -> ForestLPR:
+    """A copy of ``model`` with the input range of every transformer block's qkv and fc1
+    layer moved from the activations into the weights (SmoothQuant, Xiao et al. 2023).
+
+    Per-tensor int8 activations lose the small channels to the few large ones; each input
+    channel j is divided by ``s_j = max|x_j|^alpha / max|W_:j|^(1 - alpha)`` (``x`` over
+    ``calibration``) inside the LayerNorm before the layer (its weight and bias) and its
+    weight column multiplied by it. In fp32 the result is the same function to rounding;
+    quantised, the per-channel weights absorb the range. On the shipped weights it moved
+    the int8 path's probe cosine from 0.99877 to 0.99914 (AMD EPYC, AVX2).
+    """
+    smoothed = copy.deepcopy(model).eval()
+    pairs = [
+        (block.norm1, block.attn.qkv)
+        for block in smoothed.backbone.blocks
+        if hasattr(block, 'norm1') and hasattr(block.attn, 'qkv')
+    ] + [
+        (block.norm2, block.mlp.fc1)
+        for block in smoothed.backbone.blocks
+        if hasattr(block, 'norm2') and hasattr(block.mlp, 'fc1')
+    ]
+    pairs = [
+        (norm, linear)
+        for norm, linear in pairs
+        if isinstance(norm, torch.nn.LayerNorm) and norm.elementwise_affine
+    ]
+    ranges: dict[int, torch.Tensor] = {}
+
+    def record(module: torch.nn.Module, inputs: tuple[torch.Tensor, ...], _output) -> None:
+        values = inputs[0].detach().abs().reshape(-1, inputs[0].shape[-1]).amax(dim=0)
+        key = id(module)
+        ranges[key] = torch.maximum(ranges[key], values) if key in ranges else values
+
+    hooks = [linear.register_forward_hook(record) for _norm, linear in pairs]
+    try:
+        with torch.inference_mode():
+            smoothed(calibration)
+    finally:
+        for hook in hooks:
+            hook.remove()
+    with torch.no_grad():
+        for norm, linear in pairs:
+            activation = ranges[id(linear)].clamp(min=1e-5)
+            weight = linear.weight.abs().amax(dim=0).clamp(min=1e-5)
+            scale = (activation**alpha / weight ** (1.0 - alpha)).clamp(min=1e-5)
+            norm.weight.div_(scale)
+            if norm.bias is not None:
+                norm.bias.div_(scale)
+            linear.weight.mul_(scale)
+    return smoothed
 
 
 def run_path(model: torch.nn.Module, path: str, slices: torch.Tensor) -> torch.Tensor:
