@@ -124,13 +124,16 @@ def test_evaluate_model_and_ablation(dataset, tmp_path, capsys):
         save_random_model(runs / variant / 'best.pt', variant, seed)
     cache = tmp_path / 'cache'
     base = ['evaluate', '--dataset', str(dataset), '--time-window-s', '100', '--no-plots',
-            '--cache-dir', str(cache), '--methods', 'forestlpr,scancontext_star']  # fmt: skip
+            '--cache-dir', str(cache), '--methods', 'forestlpr,scancontext_star',
+            '--precision', 'fp32']  # fmt: skip
     # the ablation: a folder of runs -> one row per variant, all in one pass over the submaps
     data = run_json(
         capsys,
         base + ['--ablation', '--checkpoint', str(runs), '--out', str(tmp_path / 'abl'), '--json'],
     )
     assert set(data['intra']) == {'forestlpr:paper', 'forestlpr:single', 'scancontext_star'}
+    assert data['inference_paths'] == {'forestlpr:paper': 'fp32', 'forestlpr:single': 'fp32'}
+    assert data['cpu_model']
     for method in data['intra']:
         cell = data['intra'][method]['S-01']
         assert 0 <= cell['r1'] <= 1 and 0 <= cell['f1'] <= 1

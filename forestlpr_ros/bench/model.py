@@ -18,6 +18,8 @@ import sys
 import time
 from typing import Any
 
+from forestlpr_ros.model.inference_paths import PATHS
+
 DEFAULT_RUNS = {'cpu': 20, 'paper': 3}
 
 
@@ -30,16 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--threads', type=int, help='torch threads (default: all cores)')
     parser.add_argument(
         '--precision',
-        choices=[
-            'auto',
-            'fp32',
-            'bf16',
-            'int8',
-            'int8_mlp',
-            'fp32_frozen',
-            'bf16_frozen',
-            'int8_frozen',
-        ],  # fmt: skip
+        choices=['auto', *PATHS],
         default='auto',
         help="inference path; 'auto' measures them all and keeps the fastest accurate one",
     )

@@ -9,7 +9,9 @@ import sys
 import time
 from pathlib import Path
 
+from forestlpr_ros.bench.machine import cpu_model
 from forestlpr_ros.cli.common import add_config_options, config_from_args, print_json
+from forestlpr_ros.model.inference_paths import PATHS
 
 DEFAULT_METHODS = 'forestlpr,scancontext,scancontext_star,mapclosures'
 
@@ -78,6 +80,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar='LIST',
         help=f'comma-separated subset of {DEFAULT_METHODS} (default: all; '
         'with --ablation: forestlpr)',
+    )
+    parser.add_argument(
+        '--precision',
+        default='auto',
+        choices=('auto', *PATHS),
+        help="the model's inference path (default auto: the fastest accurate one on this "
+        'CPU, as the node chooses; fp32 for figures comparable across machines)',
     )
     parser.add_argument(
         '--ablation',
@@ -200,6 +209,7 @@ def run(args: argparse.Namespace) -> int:
         checkpoints,
         preprocess_config=config.preprocess,
         label_by_variant=args.ablation,
+        precision=args.precision,
     )
     out_dir = Path(args.out) if args.out else _default_out()
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -236,6 +246,12 @@ def run(args: argparse.Namespace) -> int:
         payload.update(closure_results.payload())
     payload['dataset'] = str(args.dataset)
     payload['checkpoints'] = [str(p) for p in checkpoints]
+    payload['inference_paths'] = {
+        method.name: method.extractor.precision
+        for method in methods
+        if getattr(method, 'extractor', None) is not None
+    }
+    payload['cpu_model'] = cpu_model()
     payload['cache_dir'] = str(cache_dir) if cache_dir else None
     payload['warnings'] = messages
     report = markdown_report(payload)

@@ -137,7 +137,9 @@ class ForestLPRMethod(Method):
 
     rank_outputs = staticmethod(metrics.inter_rankings_from_descriptors)
 
-    def __init__(self, checkpoint_path: str | Path, name: str = 'forestlpr') -> None:
+    def __init__(
+        self, checkpoint_path: str | Path, name: str = 'forestlpr', precision: str = 'auto'
+    ) -> None:
         from forestlpr_ros.frontend import Frontend
         from forestlpr_ros.model.checkpoint import load_checkpoint
         from forestlpr_ros.model.inference import DescriptorExtractor
@@ -149,7 +151,7 @@ class ForestLPRMethod(Method):
         loaded = load_checkpoint(self.checkpoint_path)
         self.config: ForestLPRConfig = loaded.config
         self.metadata = dict(getattr(loaded, 'metadata', {}) or {})
-        self.extractor = DescriptorExtractor(loaded.model, loaded.config)
+        self.extractor = DescriptorExtractor(loaded.model, loaded.config, precision=precision)
         self.frontend = Frontend(self.config)
         self.preprocess_config = self.config.preprocess
         self.variant = self.config.model.variant
@@ -157,7 +159,10 @@ class ForestLPRMethod(Method):
         self._identity = loaded.identity
 
     def identity(self) -> dict[str, Any]:
-        return {'descriptor_identity': self._identity}
+        # int8 (or bf16) descriptors differ from fp32 ones by ~1e-3 of cosine: cached apart;
+        # a path and its frozen twin compute the same numbers
+        numerics = self.extractor.precision.removesuffix('_frozen')
+        return {'descriptor_identity': self._identity, 'numerics': numerics}
 
     def describe(self, points: np.ndarray, preprocessed: np.ndarray | None) -> np.ndarray:
         return self.describe_batch([points], [preprocessed])[0]
@@ -382,19 +387,21 @@ def build_methods(
     *,
     preprocess_config: PreprocessConfig | None = None,
     label_by_variant: bool = False,
+    precision: str = 'auto',
 ) -> list[Method]:
     """Methods by name. ``forestlpr`` expands to one method per checkpoint, named
     ``forestlpr`` for a single one and ``forestlpr:<variant or file stem>`` otherwise (or
     always with ``label_by_variant``, the ablation). Scan-Context* uses the first checkpoint's
     preprocessing when the model is evaluated too (same input for both), else
-    ``preprocess_config``."""
+    ``preprocess_config``. ``precision``: the models' inference path (``auto``: the one the
+    node would choose on this CPU)."""
     unknown = [n for n in names if n not in METHOD_NAMES]
     if unknown:
         raise BadConfig(f'unknown method {unknown[0]!r}; known: {list(METHOD_NAMES)!r}')
     methods: list[Method] = []
     models: list[ForestLPRMethod] = []
     if 'forestlpr' in names:
-        loaded = [ForestLPRMethod(path) for path in checkpoints]
+        loaded = [ForestLPRMethod(path, precision=precision) for path in checkpoints]
         if label_by_variant or len(checkpoints) > 1:
             labels = checkpoint_labels([m.variant for m in loaded], list(checkpoints))
             for method, label in zip(loaded, labels):

@@ -52,7 +52,6 @@ import os
 import statistics
 import time
 from collections.abc import Callable, Sequence
-from typing import Literal
 
 import numpy as np
 import torch
@@ -60,19 +59,13 @@ import torch.nn.functional as F
 
 from forestlpr_ros.config import ForestLPRConfig
 from forestlpr_ros.errors import BadConfig, BadPointCloud
+from forestlpr_ros.model.inference_paths import FROZEN, PATHS, Precision
 from forestlpr_ros.model.network import ForestLPR
 
 LOGGER = logging.getLogger(__name__)
 MIN_COSINE = 0.999
 #: Timed runs per candidate path when ``precision='auto'`` (after one warm-up run each).
 PATH_RUNS = 3
-Precision = Literal[
-    'auto', 'fp32', 'bf16', 'int8', 'int8_mlp', 'fp32_frozen', 'bf16_frozen', 'int8_frozen'
-]
-#: The eager paths; each has a ``<path>_frozen`` twin (:class:`FrozenForShape`).
-EAGER_PATHS = ('fp32', 'bf16', 'int8', 'int8_mlp')
-FROZEN = '_frozen'
-PATHS = (*EAGER_PATHS, *(f'{path}{FROZEN}' for path in ('fp32', 'bf16', 'int8')))
 
 
 def available_cores() -> int:

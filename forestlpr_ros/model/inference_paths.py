@@ -1,0 +1,14 @@
+"""The names of the descriptor's inference paths (no torch import: argument parsers use them
+before the slow imports). What each path is: :mod:`forestlpr_ros.model.inference`."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+Precision = Literal[
+    'auto', 'fp32', 'bf16', 'int8', 'int8_mlp', 'fp32_frozen', 'bf16_frozen', 'int8_frozen'
+]
+#: The eager paths; each but int8_mlp has a ``<path>_frozen`` twin.
+EAGER_PATHS = ('fp32', 'bf16', 'int8', 'int8_mlp')
+FROZEN = '_frozen'
+PATHS = (*EAGER_PATHS, *(f'{path}{FROZEN}' for path in ('fp32', 'bf16', 'int8')))
