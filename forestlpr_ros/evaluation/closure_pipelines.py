@@ -110,14 +110,17 @@ def prepare_sequence(
     progress: Callable[[int], None] | None = None,
 ) -> PreparedSequence:
     """The :class:`PreparedSequence` of ``sequence`` (from ``cache``, a
-    ``harness.ResultCache``, when its identity matches: the detector's descriptor identity,
-    preprocessing and verification-geometry settings, the sequence's files)."""
+    ``harness.ResultCache``, when its identity matches: the detector's descriptor identity
+    and inference numerics, preprocessing and verification-geometry settings, the sequence's
+    files)."""
     geometry_settings = {
         k: getattr(detector.config.verification, k)
         for k in ('voxel_size', 'ground_voxel_size', 'max_points')
     }
+    precision = str(getattr(detector.extractor, 'precision', 'fp32'))
     description = {
         'identity': detector.identity,
+        'numerics': precision.removesuffix('_frozen'),  # int8 descriptors are cached apart
         'preprocess': config_hash(detector.config.preprocess),
         'geometry': geometry_settings,
         'scancontext': scancontext.ScanContextConfig().__dict__,
