@@ -143,7 +143,8 @@ def _link_latest(out_dir: Path) -> None:
 
 
 def _closure_evaluation(args, names, infos, checkpoints, cache):
-    """The closure pipelines of --methods over the selected sequences (--closures)."""
+    """The closure pipelines of --methods over the selected sequences (--closures), and the
+    inference path of the detector's descriptor."""
     from forestlpr_ros.cli.replay import detector_overrides
     from forestlpr_ros.errors import BadConfig
     from forestlpr_ros.evaluation import harness
@@ -160,7 +161,9 @@ def _closure_evaluation(args, names, infos, checkpoints, cache):
     overrides = detector_overrides(args)
     overrides.setdefault('database.exclude_recent_s', float(args.time_window_s))
     checkpoint = checkpoints[0] if checkpoints else None
-    first = LoopClosureDetector.from_checkpoint(checkpoint, overrides=overrides)
+    first = LoopClosureDetector.from_checkpoint(
+        checkpoint, overrides=overrides, precision=args.precision
+    )
 
     def detector_factory() -> LoopClosureDetector:
         return LoopClosureDetector(
@@ -168,7 +171,7 @@ def _closure_evaluation(args, names, infos, checkpoints, cache):
         )
 
     sequences = {harness.sequence_key(i, infos): load_sequence(i) for i in infos}
-    return evaluate_closure_pipelines(
+    results = evaluate_closure_pipelines(
         sequences,
         chosen,
         detector_factory,
@@ -177,6 +180,7 @@ def _closure_evaluation(args, names, infos, checkpoints, cache):
         sessions=args.sessions,
         progress=lambda total, text: harness.progress_bar(total, text, True),
     )
+    return results, str(getattr(first.extractor, 'precision', 'unknown'))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -242,8 +246,9 @@ def run(args: argparse.Namespace) -> int:
         payload = evaluation.payload()
     closure_results = None
     if args.closures:
-        closure_results = _closure_evaluation(args, names, infos, checkpoints, cache)
+        closure_results, closure_path = _closure_evaluation(args, names, infos, checkpoints, cache)
         payload.update(closure_results.payload())
+        payload['closures_inference_path'] = closure_path
     payload['dataset'] = str(args.dataset)
     payload['checkpoints'] = [str(p) for p in checkpoints]
     payload['inference_paths'] = {

@@ -77,7 +77,8 @@ class LoopClosureDetector:
     :class:`forestlpr_ros.model.inference.DescriptorExtractor`); ``checkpoint``: a path or a
     ``LoadedCheckpoint`` to build one from (default: the shipped weights) when no extractor
     is given. ``identity``: the descriptor identity stored in and checked against databases
-    (derived from the checkpoint or the extractor's model when omitted).
+    (derived from the checkpoint or the extractor's model when omitted). ``precision``: the
+    inference path of the extractor built here (``auto``: the fastest accurate one).
     """
 
     def __init__(
@@ -87,6 +88,7 @@ class LoopClosureDetector:
         checkpoint: Any = None,
         *,
         identity: str | None = None,
+        precision: str = 'auto',
     ):
         from forestlpr_ros.model.checkpoint import (
             LoadedCheckpoint,
@@ -107,7 +109,9 @@ class LoopClosureDetector:
             check_checkpoint_sections(loaded.config, config)
             # one core is kept for the geometry, which runs beside the model (prepare())
             threads = max(1, available_cores() - 1)
-            extractor = DescriptorExtractor(loaded.model, config, threads=threads)
+            extractor = DescriptorExtractor(
+                loaded.model, config, threads=threads, precision=precision
+            )
             identity = identity or descriptor_identity(config, loaded.weights_digest)
         elif identity is None:
             identity = getattr(extractor, 'identity', None)
@@ -144,6 +148,7 @@ class LoopClosureDetector:
         cls,
         path: str | os.PathLike | None = None,
         overrides: dict[str, Any] | None = None,
+        precision: str = 'auto',
     ) -> LoopClosureDetector:
         """A detector on a checkpoint (default: the shipped weights) with its configuration.
 
@@ -161,7 +166,7 @@ class LoopClosureDetector:
                 'and cannot be overridden'
             )
         config = with_overrides(loaded.config, overrides) if overrides else loaded.config
-        return cls(config, checkpoint=loaded)
+        return cls(config, checkpoint=loaded, precision=precision)
 
     def update_config(self, config: ForestLPRConfig) -> None:
         """Take ``config``'s run-time settings (policy, verification, database search):
