@@ -33,7 +33,7 @@ Quantising the attention projection too costs cosine (0.9987, refused). On an ``
 (Zen 3: AVX2, no AVX-512, no native bf16; the shipped 3-pass weights, 2 threads) the int8
 path's probe cosine was 0.99877 with every qkv and MLP layer quantised as they were
 (refused), 0.99914 after the smoothing, 0.99954 with the first half's fc2 left in fp32 (the
-path now); int8_frozen 15.4 / 17.3 ms against fp32 eager 20.9 / 22.3 ms (two runs of the
+path now); int8_frozen 15.5 / 17.5 ms against fp32 eager 20.9 / 22.3 ms (two runs of the
 benchmark). Tried and not kept:
 ``torch.compile`` (34 s compile for no gain), ONNX Runtime (a large extra dependency), the
 oneDNN quantised engine (no faster than fbgemm without AMX).
