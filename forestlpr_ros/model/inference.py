@@ -356,8 +356,9 @@ def smooth_activations(
     channel j is divided by ``s_j = max|x_j|^alpha / max|W_:j|^(1 - alpha)`` (``x`` over
     ``calibration``) inside the LayerNorm before the layer (its weight and bias) and its
     weight column multiplied by it. In fp32 the result is the same function to rounding;
-    quantised, the per-channel weights absorb the range. On the shipped weights it moved
-    the int8 path's probe cosine from 0.99877 to 0.99914 (AMD EPYC, AVX2).
+    quantised, the per-channel weights absorb the range. On the shipped weights, with every
+    qkv and MLP layer quantised, it moved the probe cosine from 0.99877 to 0.99914 (AMD
+    EPYC, AVX2).
     """
     smoothed = copy.deepcopy(model).eval()
     pairs = [
