@@ -322,7 +322,7 @@ def format_result(result: dict[str, Any]) -> str:
         f'(ours {result["ratio_to_mapclosures"]}x of it)\n'
         f'  inference path: {result["inference_path"]}; CPU {result["cpu_model"]}\n'
         f'  node stages p50 (ms): {result["stage_ms_p50"]}\n'
-        f'  node stages p95 (ms): {result.get("stage_ms_p95", {})}\n'
+        f'  node stages p95 (ms): {result["stage_ms_p95"]}\n'
         f'  {result["cpu_count"]} CPUs, load average {result["load_avg_1min"]}\n'
         f'  targets (cpu preset): p50 <= 0.5 x MapClosures, p95 <= 300 ms, sustained >= 2 Hz, '
         f'RSS <= 1024 MiB'

@@ -117,10 +117,11 @@ def prepare_sequence(
         k: getattr(detector.config.verification, k)
         for k in ('voxel_size', 'ground_voxel_size', 'max_points')
     }
-    precision = str(getattr(detector.extractor, 'precision', 'fp32'))
+    from forestlpr_ros.model.inference_paths import numerics
+
     description = {
         'identity': detector.identity,
-        'numerics': precision.removesuffix('_frozen'),  # int8 descriptors are cached apart
+        'numerics': numerics(str(getattr(detector.extractor, 'precision', 'fp32'))),
         'preprocess': config_hash(detector.config.preprocess),
         'geometry': geometry_settings,
         'scancontext': scancontext.ScanContextConfig().__dict__,

@@ -159,10 +159,12 @@ class ForestLPRMethod(Method):
         self._identity = loaded.identity
 
     def identity(self) -> dict[str, Any]:
-        # int8 (or bf16) descriptors differ from fp32 ones by ~1e-3 of cosine: cached apart;
-        # a path and its frozen twin compute the same numbers
-        numerics = self.extractor.precision.removesuffix('_frozen')
-        return {'descriptor_identity': self._identity, 'numerics': numerics}
+        from forestlpr_ros.model.inference_paths import numerics
+
+        return {
+            'descriptor_identity': self._identity,
+            'numerics': numerics(self.extractor.precision),
+        }
 
     def describe(self, points: np.ndarray, preprocessed: np.ndarray | None) -> np.ndarray:
         return self.describe_batch([points], [preprocessed])[0]

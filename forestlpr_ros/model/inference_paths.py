@@ -12,3 +12,10 @@ Precision = Literal[
 EAGER_PATHS = ('fp32', 'bf16', 'int8', 'int8_mlp')
 FROZEN = '_frozen'
 PATHS = (*EAGER_PATHS, *(f'{path}{FROZEN}' for path in ('fp32', 'bf16', 'int8')))
+
+
+def numerics(path: str) -> str:
+    """What a path computes with (``fp32``, ``bf16``, ``int8`` ...): a path and its frozen twin
+    give the same numbers, int8 or bf16 ones differ from fp32 by ~1e-3 of cosine (caches of
+    descriptors keep them apart by this)."""
+    return path.removesuffix(FROZEN)
