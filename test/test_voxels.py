@@ -5,7 +5,12 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from forestlpr_ros.loop_closure.voxels import MAX_CELLS, NeighbourGrid
+from forestlpr_ros.loop_closure.voxels import (
+    MAX_CELLS,
+    NeighbourGrid,
+    _knn,
+    least_variance_directions,
+)
 
 
 @pytest.fixture(scope='module')
@@ -81,3 +86,39 @@ def test_a_wide_cloud_gets_coarser_cells_and_the_same_answers():
 def test_bad_arguments_get_clear_errors(points, cell, bound):
     with pytest.raises(ValueError, match='NeighbourGrid'):
         NeighbourGrid(points, cell).query(np.zeros((1, 3)), distance_upper_bound=bound)
+
+
+def test_least_variance_directions_match_numpy_eigh_up_to_sign():
+    """The closed-form normals must be numpy's smallest eigenvector of each neighbourhood's
+    scatter, on flat, elongated and round neighbourhoods with some neighbours missing."""
+    rng = np.random.default_rng(5)
+    count, k = 300, 12
+    scales = np.array([[3.0, 2.0, 0.05], [4.0, 0.3, 0.1], [1.0, 1.0, 0.9]])
+    points = []
+    for u in range(count):
+        rotation = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        points.append((rng.normal(size=(k, 3)) * scales[u % 3]) @ rotation.T + rng.normal(size=3))
+    points = np.concatenate(points)
+    nearest = np.arange(count * k).reshape(count, k)
+    valid = rng.random((count, k)) > 0.2
+    valid[:, :4] = True
+    got = least_variance_directions(points, nearest, valid)
+    for u in range(count):
+        neighbourhood = points[nearest[u][valid[u]]]
+        centred = neighbourhood - neighbourhood.mean(axis=0)
+        expected = np.linalg.eigh(centred.T @ centred)[1][:, 0]
+        assert abs(float(got[u] @ expected)) > 1 - 1e-6, u
+    np.testing.assert_allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-9)
+
+
+def test_neighbour_grid_split_search_equals_one_search():
+    """A search split over the cores answers exactly as the same search in one part."""
+    rng = np.random.default_rng(6)
+    points = rng.random((20_000, 3)) * [40, 40, 5]
+    queries = rng.random((5_000, 3)) * [40, 40, 5]
+    grid = NeighbourGrid(points, 0.5)
+    distance, index = grid.query(queries, k=3, distance_upper_bound=1.0)
+    one = _knn(grid._ordered, grid._starts, grid._order, grid.origin, grid.cell, grid.shape,
+               queries, 3, 1.0)  # fmt: skip
+    np.testing.assert_array_equal(distance, one[0])
+    np.testing.assert_array_equal(index, one[1])

@@ -98,7 +98,7 @@ class LoopClosureDetector:
         )
 
         config = config if config is not None else ForestLPRConfig()
-        from forestlpr_ros.model.inference import available_cores
+        from forestlpr_ros.threads import available_cores
 
         if extractor is None:
             from forestlpr_ros.model.inference import DescriptorExtractor

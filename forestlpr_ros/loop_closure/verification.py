@@ -57,6 +57,7 @@ from scipy.spatial import cKDTree
 from forestlpr_ros.config import BevConfig, VerificationConfig
 from forestlpr_ros.loop_closure import voxels
 from forestlpr_ros.loop_closure.voxels import NeighbourGrid, voxel_downsample
+from forestlpr_ros.threads import run_in_parts
 
 logger = logging.getLogger(__name__)
 
@@ -300,31 +301,43 @@ def _best_correlations(
     spectra are computed once for all targets, and only the (2 max_shift + 1)^2 shifts
     wanted are transformed back (two small matrix products, :func:`_shift_bases`, instead
     of a whole inverse FFT per angle and target: 6x less time for the re-ranking's 36
-    angles x 25 targets at +-4 cells)."""
+    angles x 25 targets at +-4 cells). The products run in torch, whose BLAS does these
+    skinny complex products in half numpy's time (AMD EPYC, 50 targets: 10-12 against
+    21 ms), and the targets are shared among ``workers`` threads (-1: every core) when
+    torch itself runs on one thread (the node's setting; torch's own threads only slowed
+    these small products down)."""
+    import torch
+
     length = _correlation_length(targets.shape[1], max_shift)
     if not isinstance(rotated, tuple):
         rotated = _spectra(rotated, length, sigma_cells, workers=workers)
     spectrum_q, q_norms = rotated
     count = len(spectrum_q)
     spectrum_t, t_norms = _spectra(targets, length, sigma_cells, conjugate=False, workers=workers)
-    rows, columns = _shift_bases(length, max_shift)
+    rows, columns = (torch.from_numpy(m) for m in _shift_bases(length, max_shift))
     half = length // 2 + 1
+    width = rows.shape[0]
     # (L, A, M): the frequency row first, so one product per target covers every angle
-    by_row = np.ascontiguousarray(spectrum_q.transpose(1, 0, 2))
-    width = len(rows)
-    scores = np.zeros(len(targets))
-    angle_index = np.zeros(len(targets), np.int64)
-    shift = np.zeros((len(targets), 2), np.int64)
-    for k in range(len(targets)):
-        product = (by_row * spectrum_t[k][:, None, :]).reshape(length, count * half)
-        window = ((rows @ product).reshape(-1, half) @ columns).real  # (W*A, W)
-        window = window.reshape(width, count, width)
-        window /= np.maximum(q_norms * t_norms[k], 1e-12)[None, :, None]
-        si, a, sj = np.unravel_index(int(np.argmax(window)), window.shape)
-        scores[k] = float(window[si, a, sj])
-        angle_index[k] = a
-        shift[k] = (si - max_shift, sj - max_shift)
-    return scores, angle_index, shift
+    by_row = torch.from_numpy(np.ascontiguousarray(spectrum_q.transpose(1, 0, 2)))
+    target_spectra = torch.from_numpy(np.ascontiguousarray(spectrum_t))
+    windows = np.empty((len(targets), width, count, width), np.float32)
+
+    def correlate(start: int, stop: int) -> None:
+        for k in range(start, stop):
+            product = (by_row * target_spectra[k][:, None, :]).reshape(length, count * half)
+            window = ((rows @ product).reshape(-1, half) @ columns).real  # (W*A, W)
+            windows[k] = window.reshape(width, count, width).numpy()
+
+    parts = 1 if torch.get_num_threads() > 1 else (workers if workers > 0 else len(targets))
+    run_in_parts(correlate, len(targets), parts)
+    norms = q_norms[None, :] * t_norms[:, None]  # (K, A)
+    windows /= np.maximum(norms, 1e-12)[:, None, :, None].astype(np.float32)
+    flat = windows.reshape(len(targets), -1)
+    best = flat.argmax(axis=1)
+    scores = flat[np.arange(len(targets)), best].astype(np.float64)
+    si, angle_index, sj = np.unravel_index(best, windows.shape[1:])
+    shift = np.stack([si - max_shift, sj - max_shift], axis=1).astype(np.int64)
+    return scores, angle_index.astype(np.int64), shift
 
 
 def _elevation(ground: np.ndarray, query_xy: np.ndarray, neighbours: int = 8) -> np.ndarray:
@@ -836,14 +849,7 @@ def _surface_normals(
     distance, nearest = tree.query(points[unique], k=k, distance_upper_bound=radius)
     valid = np.isfinite(distance.reshape(len(unique), k))
     nearest = np.where(valid, nearest.reshape(len(unique), k), unique[:, None])
-    neighbourhood = points[nearest]  # (U, k, 3); missing neighbours repeat the point itself
-    weights = valid[..., None].astype(np.float64)
-    count = np.maximum(weights.sum(axis=1), 1.0)
-    mean = (neighbourhood * weights).sum(axis=1) / count
-    centred = (neighbourhood - mean[:, None]) * weights
-    scatter = np.einsum('nki,nkj->nij', centred, centred)
-    _, vectors = np.linalg.eigh(scatter)
-    normals = vectors[:, :, 0]
+    normals = voxels.least_variance_directions(points, nearest, valid)
     return normals[inverse]
 
 

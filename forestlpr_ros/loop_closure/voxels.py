@@ -24,9 +24,14 @@ import math
 import numba
 import numpy as np
 
+from forestlpr_ros.threads import run_in_parts
+
 #: A neighbour grid's dense cell table (4 bytes a cell) above this many cells gets coarser
 #: cells (still exact).
 MAX_CELLS = 4_000_000
+#: A search splits over the cores in parts of at least this many queries (fewer gain less
+#: than a thread's hand-over costs).
+SPLIT_QUERIES = 1000
 
 
 @numba.njit(cache=True, nogil=True)
@@ -228,6 +233,74 @@ def _knn(points, starts, order, origin, cell, shape, queries, k, bound):
     return distance, index
 
 
+@numba.njit(cache=True, nogil=True)
+def least_variance_directions(points, nearest, valid):
+    """(U,3) unit direction of least variance of each neighbourhood: the rows
+    ``points[nearest[u]]`` where ``valid[u]`` (a surface normal, up to sign).
+
+    The smallest eigenvalue of the 3x3 scatter in closed form (the trigonometric solution
+    of its characteristic cubic), its eigenvector as the longest cross product of two rows
+    of scatter - lambda I: a tenth of numpy's batched ``eigh`` on a few thousand points.
+    A neighbourhood with no spread in two directions has no unique normal: z then.
+    """
+    count = nearest.shape[0]
+    out = np.zeros((count, 3))
+    for u in range(count):
+        n = 0
+        mean = np.zeros(3)
+        for j in range(nearest.shape[1]):
+            if valid[u, j]:
+                for a in range(3):
+                    mean[a] += points[nearest[u, j], a]
+                n += 1
+        if n == 0:
+            out[u, 2] = 1.0
+            continue
+        mean /= n
+        c = np.zeros((3, 3))
+        for j in range(nearest.shape[1]):
+            if valid[u, j]:
+                d0 = points[nearest[u, j], 0] - mean[0]
+                d1 = points[nearest[u, j], 1] - mean[1]
+                d2 = points[nearest[u, j], 2] - mean[2]
+                c[0, 0] += d0 * d0
+                c[0, 1] += d0 * d1
+                c[0, 2] += d0 * d2
+                c[1, 1] += d1 * d1
+                c[1, 2] += d1 * d2
+                c[2, 2] += d2 * d2
+        c[1, 0], c[2, 0], c[2, 1] = c[0, 1], c[0, 2], c[1, 2]
+        q = (c[0, 0] + c[1, 1] + c[2, 2]) / 3.0
+        off = c[0, 1] ** 2 + c[0, 2] ** 2 + c[1, 2] ** 2
+        p = math.sqrt(((c[0, 0] - q) ** 2 + (c[1, 1] - q) ** 2 + (c[2, 2] - q) ** 2 + 2 * off) / 6)
+        if p <= 1e-12 * max(q, 1e-300):
+            out[u, 2] = 1.0  # isotropic or a single point: no preferred direction
+            continue
+        b = (c - q * np.eye(3)) / p
+        det = (
+            b[0, 0] * (b[1, 1] * b[2, 2] - b[1, 2] * b[2, 1])
+            - b[0, 1] * (b[1, 0] * b[2, 2] - b[1, 2] * b[2, 0])
+            + b[0, 2] * (b[1, 0] * b[2, 1] - b[1, 1] * b[2, 0])
+        )
+        phi = math.acos(min(1.0, max(-1.0, det / 2.0))) / 3.0
+        smallest = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+        m = c - smallest * np.eye(3)
+        best = 0.0
+        for i, j in ((0, 1), (0, 2), (1, 2)):
+            x = m[i, 1] * m[j, 2] - m[i, 2] * m[j, 1]
+            y = m[i, 2] * m[j, 0] - m[i, 0] * m[j, 2]
+            z = m[i, 0] * m[j, 1] - m[i, 1] * m[j, 0]
+            norm = x * x + y * y + z * z
+            if norm > best:
+                best = norm
+                out[u, 0], out[u, 1], out[u, 2] = x, y, z
+        if best <= 0.0:
+            out[u, 2] = 1.0
+        else:
+            out[u] /= math.sqrt(best)
+    return out
+
+
 class NeighbourGrid:
     """Exact bounded nearest-neighbour searches over (N,3) points (see the module docstring).
 
@@ -262,17 +335,23 @@ class NeighbourGrid:
         if not (0 < distance_upper_bound < np.inf):
             raise ValueError('NeighbourGrid.query: distance_upper_bound must be finite, > 0')
         queries = np.ascontiguousarray(np.asarray(queries, dtype=np.float64).reshape(-1, 3))
-        distance, index = _knn(
-            self._ordered,
-            self._starts,
-            self._order,
-            self.origin,
-            self.cell,
-            self.shape,
-            queries,
-            int(k),
-            float(distance_upper_bound),
-        )
+
+        def search(start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
+            return _knn(
+                self._ordered,
+                self._starts,
+                self._order,
+                self.origin,
+                self.cell,
+                self.shape,
+                queries[start:stop],
+                int(k),
+                float(distance_upper_bound),
+            )
+
+        found = run_in_parts(search, len(queries), len(queries) // SPLIT_QUERIES)
+        distance = np.concatenate([part[0] for part in found])
+        index = np.concatenate([part[1] for part in found])
         if k == 1:
             return distance[:, 0], index[:, 0]
         return distance, index
@@ -284,3 +363,4 @@ def warm_up() -> None:
     grid = NeighbourGrid(np.zeros((2, 3)), 0.5)
     grid.query(np.zeros((1, 3)), k=1, distance_upper_bound=1.0)
     voxel_downsample(np.zeros((2, 4)), 0.3)
+    least_variance_directions(np.eye(3), np.zeros((1, 3), np.int64), np.ones((1, 3), np.bool_))

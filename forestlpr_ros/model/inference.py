@@ -48,7 +48,6 @@ import copy
 import ctypes
 import logging
 import math
-import os
 import statistics
 import time
 from collections.abc import Callable, Sequence
@@ -61,19 +60,12 @@ from forestlpr_ros.config import ForestLPRConfig
 from forestlpr_ros.errors import BadConfig, BadPointCloud
 from forestlpr_ros.model.inference_paths import FROZEN, PATHS, Precision
 from forestlpr_ros.model.network import ForestLPR
+from forestlpr_ros.threads import available_cores
 
 LOGGER = logging.getLogger(__name__)
 MIN_COSINE = 0.999
 #: Timed runs per candidate path when ``precision='auto'`` (after one warm-up run each).
 PATH_RUNS = 3
-
-
-def available_cores() -> int:
-    """CPU cores this process may run on (affinity-aware)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not Linux
-        return max(1, os.cpu_count() or 1)
 
 
 def native_bf16() -> bool:
