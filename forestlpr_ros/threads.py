@@ -30,7 +30,9 @@ def available_cores() -> int:
 
 
 @functools.lru_cache(maxsize=1)
-def _pool() -> ThreadPoolExecutor:
+def _pool(pid: int) -> ThreadPoolExecutor:
+    """The shared threads of process ``pid``: a forked child makes its own (its parent's
+    threads did not survive the fork)."""
     return ThreadPoolExecutor(max(1, available_cores() - 1), thread_name_prefix=_PREFIX)
 
 
@@ -43,6 +45,6 @@ def run_in_parts(work: Callable[[int, int], T], total: int, parts: int) -> list[
     bounds = [total * i // parts for i in range(parts + 1)]
     if parts == 1 or threading.current_thread().name.startswith(_PREFIX):
         return [work(bounds[i], bounds[i + 1]) for i in range(parts)]
-    jobs = [_pool().submit(work, bounds[i], bounds[i + 1]) for i in range(1, parts)]
+    jobs = [_pool(os.getpid()).submit(work, bounds[i], bounds[i + 1]) for i in range(1, parts)]
     first = work(bounds[0], bounds[1])
     return [first, *(job.result() for job in jobs)]

@@ -122,3 +122,22 @@ def test_neighbour_grid_split_search_equals_one_search():
                queries, 3, 1.0)  # fmt: skip
     np.testing.assert_array_equal(distance, one[0])
     np.testing.assert_array_equal(index, one[1])
+
+
+def test_split_search_in_a_forked_child_after_the_parent_used_its_threads():
+    """A child forked after the parent's split searches makes its own threads (the parent's
+    did not survive the fork): its split search must finish, with the same answers."""
+    import multiprocessing
+
+    rng = np.random.default_rng(7)
+    points = rng.random((5_000, 3)) * 20
+    queries = rng.random((4_000, 3)) * 20
+    expected = NeighbourGrid(points, 0.5).query(queries, k=1, distance_upper_bound=1.0)
+    with multiprocessing.get_context('fork').Pool(1) as pool:
+        got = pool.apply_async(_split_search, (points, queries)).get(timeout=60)
+    np.testing.assert_array_equal(got[0], expected[0])
+    np.testing.assert_array_equal(got[1], expected[1])
+
+
+def _split_search(points, queries):
+    return NeighbourGrid(points, 0.5).query(queries, k=1, distance_upper_bound=1.0)
