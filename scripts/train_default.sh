@@ -13,7 +13,8 @@
 #   scripts/train_default.sh campaign   # the campaign recipe on every finished world (--resume)
 #   scripts/train_default.sh whiten     # fit the campaign checkpoint's descriptor whitening
 #   scripts/train_default.sh distill    # teach one pass the yaw-averaged descriptor, whiten it
-#   scripts/train_default.sh compress   # the shipped weights: 4 of the 12 blocks, 3 passes
+#   scripts/train_default.sh compress   # session 10: 4 of the 12 blocks, 3 passes
+#   scripts/train_default.sh finetune   # the shipped weights: session 10's trained further as run
 #
 # Sized for a 2-core CPU. Measured 2026-12-15 (the ablation run, same recipe, beside an
 # evaluation): simulating the train, validation and evaluation worlds 7 min (two processes),
@@ -271,6 +272,51 @@ compress() {
     --set 'heading_shifts=[2.0]' --out "$COMPRESS_OUT/shipped.pt"
 }
 
+# The shipped weights since session 12: the session-10 weights (FINETUNE_FROM, read from git
+# when unset) trained further *as the node runs them* (model.heading_shifts [2.0]: the loss
+# sees the three-pass average), with multi-similarity over 16 places x 2 views, shifts of up
+# to 1.5 m, a 60-degree sector blanked with probability 0.3 and density dropout 0.05, lr
+# 2e-5, on the 12 worlds of seeds 101-103; the checkpoint is the best validation score on
+# worlds with intra-sequence revisits (karawatha, anymal, venman of seed 211, 2 x 200
+# submaps, simulated here). Measured 2026-12-17 on the 2-core AMD EPYC: 2.7 s per step with
+# the validation every 50 steps (600 steps ~30 min), the BEV cache 4 min.
+FINETUNE_FROM=${FINETUNE_FROM:-}
+FINETUNE_FROM_COMMIT=${FINETUNE_FROM_COMMIT:-e0b9d3c}
+FINETUNE_SEEDS=${FINETUNE_SEEDS:-"101 102 103"}
+FINETUNE_STEPS=${FINETUNE_STEPS:-600}
+FINETUNE_VAL_PRESETS=${FINETUNE_VAL_PRESETS:-"karawatha anymal venman"}
+FINETUNE_OUT=${FINETUNE_OUT:-$RUNS/finetune}
+
+finetune() {
+  mkdir -p "$FINETUNE_OUT"
+  local start=$FINETUNE_FROM
+  if [ -z "$start" ]; then
+    start=$FINETUNE_OUT/start.pt
+    git show "$FINETUNE_FROM_COMMIT:forestlpr_ros/weights/forestlpr_cpu.pt" > "$start"
+  fi
+  local worlds=()
+  for seed in $FINETUNE_SEEDS; do
+    for preset in $PRESETS; do
+      simulate "$preset" "$seed" "$CAMPAIGN_SEQUENCES" "$CAMPAIGN_SUBMAPS" \
+        "$DATA/train/${preset}_s$seed"
+      worlds+=(--dataset "$DATA/train/${preset}_s$seed")
+    done
+  done
+  for preset in $FINETUNE_VAL_PRESETS; do
+    simulate "$preset" 211 2 200 "$DATA/val211"
+  done
+  $FL train --config config/forestlpr.yaml --set model.depth=4 --set 'model.levels=[2,3,4]' \
+    --set model.stem=polar --set model.pooling=rings --set model.whitening=true \
+    --set 'model.heading_shifts=[2.0]' "${worlds[@]}" --val-dataset "$DATA/val211" \
+    --out "$FINETUNE_OUT" --cache-dir "$CACHE" --init-from "$start" \
+    --stage1-steps "$FINETUNE_STEPS" --stage2-steps 0 --loss multi_similarity \
+    --batch-size 16 --views-per-place 2 --lr-stage1 2e-5 --positive-iou 0.5 \
+    --negative-distance 25 --train-set positive_search_radius=5.0 \
+    --mining-refresh-steps 100 --train-set mining_max_samples=600 --checkpoint-every 25 \
+    --steps-per-epoch 50 --val-time-window-s "$TIME_WINDOW_S" --threads 2 --shift-m 1.5 \
+    --occlusion-probability 0.3 --density-dropout 0.05 --resume
+}
+
 train() {
   # shellcheck disable=SC2046
   $FL train $(train_args) --cache-dir "$CACHE" --out "$RUNS/cpu" --preset cpu \
@@ -333,6 +379,7 @@ case "$STEP" in
   whiten) whiten ;;
   distill) distill ;;
   compress) compress ;;
+  finetune) finetune ;;
   all) data; train; evaluate; ablation ;;
-  *) echo "usage: $0 [all|data|train|evaluate|ablation|levers|worlds|campaign|whiten|distill|compress]" >&2; exit 2 ;;
+  *) echo "usage: $0 [all|data|train|evaluate|ablation|levers|worlds|campaign|whiten|distill|compress|finetune]" >&2; exit 2 ;;
 esac
