@@ -105,7 +105,7 @@ verification:
   min_correlation: 0.08
   fitness_distance: 0.3
   max_offset: 3.0
-  min_contrast: 0.02
+  min_contrast: 0.021
   highpass_m: 2.0
   registration: yaw
   workers: 0

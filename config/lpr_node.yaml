@@ -4,7 +4,7 @@
 #   ros2 run forestlpr_ros lpr_node --ros-args --params-file config/lpr_node.yaml
 # preprocess.*, bev.* and model.* are not listed: they default to what the checkpoint was
 # trained with (baked into the weights and the database; read-only). Nor is
-# policy.distance_threshold: each checkpoint carries its own operating point (shipped: 0.044),
+# policy.distance_threshold: each checkpoint carries its own operating point (shipped: 2.0),
 # add it here only to override that. The values below are the shipped weights' own; any
 # listed value overrides the checkpoint's. Integers are fine for doubles (exclude_recent_s:
 # 600). To start from the CLI's YAML instead, pass -p config_file:=config/forestlpr.yaml
@@ -54,7 +54,7 @@ lpr_node:
       min_correlation: 0.08
       fitness_distance: 0.3
       max_offset: 3.0
-      min_contrast: 0.02
+      min_contrast: 0.021
       highpass_m: 2.0
       registration: yaw
       workers: 0

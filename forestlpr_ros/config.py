@@ -415,7 +415,9 @@ class VerificationConfig:
     filtered images, so ``min_correlation`` and ``rerank_min_correlation`` are on that
     scale (other places ~0.05-0.1). ``min_contrast``: an accepted pose must pair at least
     this share of band points more than the best pose 10 degrees or 1 m off it does (a right
-    alignment is a peak of the fitness; dense clutter pairs points under any nearby pose).
+    alignment is a peak of the fitness; dense clutter pairs points under any nearby pose;
+    0.021 since session 12: karawatha's two wrong places at 0.0204-0.0206, its true ones from
+    0.0214).
     ``registration``: ``'yaw'`` rotates about z only (x, y, z and yaw are estimated): the
     pipeline's submaps are level (the ground segmentation assumes z up), and a free roll
     and pitch tilted the estimate by 2-5 degrees in dense understorey (karawatha, where the
@@ -482,7 +484,7 @@ class VerificationConfig:
         3.0, '(0, inf)', 'reject a verified horizontal offset above this (m)'
     )
     min_contrast: float = live_setting(
-        0.02, '[-1, 1]', 'reject a pose whose fitness is not this far above its neighbours'
+        0.021, '[-1, 1]', 'reject a pose whose fitness is not this far above its neighbours'
     )
     highpass_m: float = live_setting(
         2.0, '[0, inf)', 'sigma of the blur removed from band images before correlation (m)'
