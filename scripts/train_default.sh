@@ -278,8 +278,8 @@ compress() {
 # to 1.5 m, a 60-degree sector blanked with probability 0.3 and density dropout 0.05, lr
 # 2e-5, on the 12 worlds of seeds 101-103; the checkpoint is the best validation score on
 # worlds with intra-sequence revisits (karawatha, anymal, venman of seed 211, 2 x 200
-# submaps, simulated here). Measured 2026-12-17 on the 2-core AMD EPYC: 2.7 s per step with
-# the validation every 50 steps (600 steps ~30 min), the BEV cache 4 min.
+# submaps, simulated here). Measured 2026-12-17 on the 2-core AMD EPYC: 3.3 s per step with
+# the validation every 50 steps (600 steps 33 min), the BEV cache 4 min.
 FINETUNE_FROM=${FINETUNE_FROM:-}
 FINETUNE_FROM_COMMIT=${FINETUNE_FROM_COMMIT:-e0b9d3c}
 FINETUNE_SEEDS=${FINETUNE_SEEDS:-"101 102 103"}
