@@ -237,6 +237,12 @@ distill() {
   fi
 }
 
+earlier_weights() {  # file commit out: prints file if given, else writes commit's shipped weights to out
+  if [ -n "$1" ]; then echo "$1"; return; fi
+  git show "$2:forestlpr_ros/weights/forestlpr_cpu.pt" > "$3"
+  echo "$3"
+}
+
 # The shipped weights since session 10 (forestlpr_ros.training.distill --blocks --mimic): the
 # session-8 weights (COMPRESS_TEACHER, read from git when unset) compressed to the transformer
 # blocks COMPRESS_BLOCKS of their 12, the teacher describing the student's own turned and
@@ -255,11 +261,8 @@ COMPRESS_OUT=${COMPRESS_OUT:-$RUNS/compress}
 
 compress() {
   mkdir -p "$COMPRESS_OUT"
-  local teacher=$COMPRESS_TEACHER
-  if [ -z "$teacher" ]; then
-    teacher=$COMPRESS_OUT/teacher.pt
-    git show "$COMPRESS_TEACHER_COMMIT:forestlpr_ros/weights/forestlpr_cpu.pt" > "$teacher"
-  fi
+  local teacher
+  teacher=$(earlier_weights "$COMPRESS_TEACHER" "$COMPRESS_TEACHER_COMMIT" "$COMPRESS_OUT/teacher.pt")
   local worlds=()
   for seed in $COMPRESS_SEEDS; do
     for preset in $PRESETS; do worlds+=(--dataset "$DATA/train/${preset}_s$seed"); done
@@ -289,11 +292,8 @@ FINETUNE_OUT=${FINETUNE_OUT:-$RUNS/finetune}
 
 finetune() {
   mkdir -p "$FINETUNE_OUT"
-  local start=$FINETUNE_FROM
-  if [ -z "$start" ]; then
-    start=$FINETUNE_OUT/start.pt
-    git show "$FINETUNE_FROM_COMMIT:forestlpr_ros/weights/forestlpr_cpu.pt" > "$start"
-  fi
+  local start
+  start=$(earlier_weights "$FINETUNE_FROM" "$FINETUNE_FROM_COMMIT" "$FINETUNE_OUT/start.pt")
   local worlds=()
   for seed in $FINETUNE_SEEDS; do
     for preset in $PRESETS; do
