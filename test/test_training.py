@@ -689,6 +689,29 @@ def test_place_plans_hold_distinct_places_with_positive_views(sequences) -> None
     assert second in closest
 
 
+def test_turn_consistency_adds_each_query_turned_and_pulls_it_in(sequences) -> None:
+    from forestlpr_ros.training.data import pair_labels
+    from forestlpr_ros.training.loss import turn_consistency_loss
+
+    plain = tiny_training(loss='multi_similarity', batch_size=3, views_per_place=2)
+    turned = dataclasses.replace(plain, turn_consistency=0.5)
+    data = TrainingSet(sequences, plain)
+    base = plan_step(data, plain, 1, 5, None)
+    plan = plan_step(data, turned, 1, 5, None)
+    assert plan.indices.shape == (3, 3) == plan.angles.shape
+    assert np.array_equal(plan.indices[:, :2], base.indices)  # the same places and views
+    assert np.array_equal(plan.indices[:, 2], plan.indices[:, 0])  # the query again
+    assert np.all(plan.angles[:, 2] != plan.angles[:, 0])  # under another turn
+    labels = pair_labels(data, plan.indices)
+    assert np.all(labels[np.arange(0, 9, 3), np.arange(2, 9, 3)] == 1)
+    same = _unit(0.0, 0.3, 0.0, 1.0, 1.2, 1.0).reshape(2, 3, 2)
+    assert float(turn_consistency_loss(same)) == pytest.approx(0.0, abs=1e-6)
+    apart = _unit(0.0, 0.3, 0.5, 1.0, 1.2, 1.0).reshape(2, 3, 2)
+    assert float(turn_consistency_loss(apart)) == pytest.approx((1 - math.cos(0.5)) / 2)
+    with pytest.raises(BadConfig, match='pair loss'):
+        tiny_training(turn_consistency=1.0)
+
+
 def test_augmentations_do_what_they_say_and_are_seeded() -> None:
     from forestlpr_ros.training.augment import augment_batch, degrade
 
@@ -745,11 +768,13 @@ def test_pair_loss_run_with_augmentation_trains_and_resumes_exactly(tmp_path, se
         density_dropout=0.1,
         density_noise=0.1,
         slice_jitter=0.3,
+        turn_consistency=0.5,
     )
     training = tiny_training(stage1_steps=2, stage2_steps=2, **levers)
     _trainer(tmp_path, sequences, training, 'straight').run()
     metrics = json.loads((tmp_path / 'straight' / 'metrics.json').read_text())
     assert all(np.isfinite(e['loss']) and e['loss'] > 0 for e in metrics['history'])
+    assert all(-1.0 <= e['turn_cos'] <= 1.0 for e in metrics['history'])
     resumed = dataclasses.replace(training, num_workers=1)
     assert _trainer(tmp_path, sequences, resumed, 'resumed').run(stop_after=3)['stopped']
     _trainer(tmp_path, sequences, resumed, 'resumed').run(resume=True)

@@ -66,6 +66,10 @@ class TrainingConfig:
     ms_alpha: float = 2.0
     ms_beta: float = 50.0
     ms_base: float = 0.5
+    # weight of ``1 - cos`` between each place's query and its own BEV turned by another
+    # random yaw, one more view per place (0: off). The pair losses leave a turned copy
+    # alone once it is nearer than the hardest negative; this term keeps pulling it in.
+    turn_consistency: float = 0.0
     # BEV-space augmentation (all off: the shipped recipe). Shifts of up to shift_m metres
     # (the range of positives); a sector of occlusion_deg degrees blanked about the sensor
     # with probability occlusion_probability (a blind sector, people, the robot's body);
@@ -111,6 +115,11 @@ class TrainingConfig:
         _check(self.views_per_place >= 2, 'views_per_place must be >= 2 (a positive per place)')
         _check(self.temperature > 0, f'temperature must be > 0, got {self.temperature!r}')
         _check(self.ms_alpha > 0 and self.ms_beta > 0, 'ms_alpha and ms_beta must be > 0')
+        _check(self.turn_consistency >= 0, 'turn_consistency must be >= 0')
+        _check(
+            not self.turn_consistency or self.loss != 'triplet',
+            'turn_consistency needs a pair loss (multi_similarity or infonce)',
+        )
         _check(self.shift_m >= 0, f'shift_m must be >= 0, got {self.shift_m!r}')
         for name in ('occlusion_probability', 'density_dropout', 'slice_jitter'):
             value = getattr(self, name)
@@ -122,6 +131,12 @@ class TrainingConfig:
     def pair_loss(self) -> bool:
         """Batches of P places x K views with a loss over every pair (not triplets)."""
         return self.loss != 'triplet'
+
+    @property
+    def views_in_batch(self) -> int:
+        """Views per place in a pair-loss batch: with ``turn_consistency`` the last one is
+        the place's query again, turned by another yaw."""
+        return self.views_per_place + (1 if self.turn_consistency else 0)
 
     @property
     def augments(self) -> bool:

@@ -120,6 +120,14 @@ def info_nce_loss(
     return loss, _pair_stats(similarity, positive, negative, usable)
 
 
+def turn_consistency_loss(descriptors: torch.Tensor) -> torch.Tensor:
+    """descriptors (P, V, D) L2-normalised, the last view of each place its first turned by
+    another yaw: the mean of ``1 - cos`` between the two."""
+    if descriptors.ndim != 3 or descriptors.shape[1] < 2:
+        raise ValueError(f'descriptors must be (P, V >= 2, D), got {tuple(descriptors.shape)}')
+    return cosine_distance(descriptors[:, 0], descriptors[:, -1]).mean()
+
+
 def _pair_stats(
     similarity: torch.Tensor, positive: torch.Tensor, negative: torch.Tensor, active: torch.Tensor
 ) -> dict[str, float]:

@@ -159,7 +159,9 @@ def plan_places(
     has fewer). Every place is a negative of all places before it, so the batch's places
     are distinct. Once descriptors exist, every second place is drawn among the
     ``mining_pool`` queries most similar to the previous place: the batch then holds hard
-    negative pairs for every anchor's loss, not only random ones.
+    negative pairs for every anchor's loss, not only random ones. With
+    ``turn_consistency`` a last column repeats each place's query (its own turn and
+    augmentation seed).
     """
     rng = np.random.default_rng([config.seed, stage, step, 4])
     places = config.batch_size_of(stage)
@@ -179,5 +181,7 @@ def plan_places(
         rows[r, 0] = anchor
         rows[r, 1:] = rng.choice(positives, views - 1, replace=positives.size < views - 1)
         allowed &= data.negative_mask(anchor)
+    if config.turn_consistency:
+        rows = np.concatenate([rows, rows[:, :1]], axis=1)
     angles, seeds = _angles_and_seeds(rng, config, rows.shape)
     return StepPlan(rows, angles, seeds, places=True)

@@ -57,7 +57,12 @@ from forestlpr_ros.training.data import (
     single_variant_config,
     stage_channels,
 )
-from forestlpr_ros.training.loss import info_nce_loss, multi_similarity_loss, triplet_loss
+from forestlpr_ros.training.loss import (
+    info_nce_loss,
+    multi_similarity_loss,
+    triplet_loss,
+    turn_consistency_loss,
+)
 from forestlpr_ros.training.mining import (
     autocast,
     bf16_available,
@@ -612,12 +617,19 @@ class Trainer:
     ) -> tuple[torch.Tensor, dict[str, float]]:
         """The configured loss of one step's descriptors (M, D)."""
         cfg = self.training
-        if cfg.loss == 'multi_similarity':
-            return multi_similarity_loss(
-                descriptors, labels, alpha=cfg.ms_alpha, beta=cfg.ms_beta, base=cfg.ms_base
-            )
-        if cfg.loss == 'infonce':
-            return info_nce_loss(descriptors, labels, temperature=cfg.temperature)
+        if cfg.pair_loss:
+            if cfg.loss == 'multi_similarity':
+                loss, stats = multi_similarity_loss(
+                    descriptors, labels, alpha=cfg.ms_alpha, beta=cfg.ms_beta, base=cfg.ms_base
+                )
+            else:
+                loss, stats = info_nce_loss(descriptors, labels, temperature=cfg.temperature)
+            if cfg.turn_consistency:
+                places = descriptors.reshape(-1, cfg.views_in_batch, descriptors.shape[-1])
+                turned = turn_consistency_loss(places)
+                stats['turn_cos'] = 1.0 - float(turned.detach())
+                loss = loss + cfg.turn_consistency * turned
+            return loss, stats
         width = 2 + cfg.negatives
         return triplet_loss(descriptors.reshape(-1, width, descriptors.shape[-1]), cfg.margin)
 
@@ -630,6 +642,8 @@ class Trainer:
         entry['steps'] += 1
         entry['loss_sum'] += loss
         entry['active_sum'] += stats['active']
+        if 'turn_cos' in stats:
+            entry['turn_cos_sum'] = entry.get('turn_cos_sum', 0.0) + stats['turn_cos']
         entry['step'] = step
         entry['lr'] = stats['lr']
         entry['wall_s'] = round(self._wall_before + time.monotonic() - self._started, 1)
@@ -641,6 +655,8 @@ class Trainer:
         entry['closed'] = True
         entry['loss'] = entry['loss_sum'] / max(entry['steps'], 1)
         entry['active'] = entry['active_sum'] / max(entry['steps'], 1)
+        if 'turn_cos_sum' in entry:
+            entry['turn_cos'] = entry['turn_cos_sum'] / max(entry['steps'], 1)
         entry['epoch'] = sum(1 for e in self.history if e.get('stage') == stage)
         if not self.dist.is_main:
             return
@@ -649,11 +665,12 @@ class Trainer:
         val['seconds'] = round(time.monotonic() - t0, 1)
         entry['val'] = val
         logger.info(
-            'stage %d step %d: loss %.4f active %.2f val %s',
+            'stage %d step %d: loss %.4f active %.2f%s val %s',
             stage,
             step,
             entry['loss'],
             entry['active'],
+            f' turned cos {entry["turn_cos"]:.3f}' if 'turn_cos' in entry else '',
             {k: val.get(k) for k in ('score', 'intra_r1', 'inter_r1')},
         )
         if (
