@@ -119,6 +119,20 @@ worlds() {  # the same in the background, so that training can run meanwhile
   echo "simulating the campaign worlds in the background (pid $!, log $DATA/worlds.log)"
 }
 
+seed_worlds() {  # WORLDS=(--dataset DIR ...): the campaign worlds of the seeds "$1";
+  # with "simulate" as "$2" each missing world is simulated first
+  WORLDS=()
+  for seed in $1; do
+    for preset in $PRESETS; do
+      local dir="$DATA/train/${preset}_s$seed"
+      if [ "${2:-}" = simulate ]; then
+        simulate "$preset" "$seed" "$CAMPAIGN_SEQUENCES" "$CAMPAIGN_SUBMAPS" "$dir"
+      fi
+      WORLDS+=(--dataset "$dir")
+    done
+  done
+}
+
 finished_worlds() {  # --dataset of every campaign world whose simulation has finished
   local args=()
   for seed in $CAMPAIGN_SEEDS; do
@@ -220,16 +234,13 @@ DISTILL_OUT=${DISTILL_OUT:-$RUNS/distill}
 DISTILL_CANONICAL=${DISTILL_CANONICAL:-0}
 
 distill() {
-  local worlds=()
-  for seed in $DISTILL_SEEDS; do
-    for preset in $PRESETS; do worlds+=(--dataset "$DATA/train/${preset}_s$seed"); done
-  done
-  $NICE $PY -m forestlpr_ros.training.distill --checkpoint "$DISTILL_TEACHER" "${worlds[@]}" \
+  seed_worlds "$DISTILL_SEEDS"
+  $NICE $PY -m forestlpr_ros.training.distill --checkpoint "$DISTILL_TEACHER" "${WORLDS[@]}" \
     --cache-dir "$CACHE" --out "$DISTILL_OUT" --phases "$DISTILL_PHASES" \
     --steps "$DISTILL_STEPS" --batch-size 16 --lr 1e-4 --threads "${CAMPAIGN_THREADS:-2}" \
     --resume
   $NICE $PY -m forestlpr_ros.training.whitening --checkpoint "$DISTILL_OUT/last.pt" \
-    "${worlds[@]}" --cache-dir "$CACHE" --out "$DISTILL_OUT/whitened.pt" \
+    "${WORLDS[@]}" --cache-dir "$CACHE" --out "$DISTILL_OUT/whitened.pt" \
     --time-window-s "$TIME_WINDOW_S" --threads "${CAMPAIGN_THREADS:-2}"
   if [ "$DISTILL_CANONICAL" -gt 0 ]; then
     $PY -m forestlpr_ros.training.canonical --checkpoint "$DISTILL_OUT/whitened.pt" \
@@ -263,11 +274,8 @@ compress() {
   mkdir -p "$COMPRESS_OUT"
   local teacher
   teacher=$(earlier_weights "$COMPRESS_TEACHER" "$COMPRESS_TEACHER_COMMIT" "$COMPRESS_OUT/teacher.pt")
-  local worlds=()
-  for seed in $COMPRESS_SEEDS; do
-    for preset in $PRESETS; do worlds+=(--dataset "$DATA/train/${preset}_s$seed"); done
-  done
-  $NICE $PY -m forestlpr_ros.training.distill --checkpoint "$teacher" "${worlds[@]}" \
+  seed_worlds "$COMPRESS_SEEDS"
+  $NICE $PY -m forestlpr_ros.training.distill --checkpoint "$teacher" "${WORLDS[@]}" \
     --cache-dir "$CACHE" --out "$COMPRESS_OUT" --phases 1 --whitened --mimic \
     --blocks "$COMPRESS_BLOCKS" --student-shift-m 1.5 --steps "$COMPRESS_STEPS" \
     --batch-size 16 --lr 1e-4 --threads "${CAMPAIGN_THREADS:-2}" --resume
@@ -294,20 +302,13 @@ finetune() {
   mkdir -p "$FINETUNE_OUT"
   local start
   start=$(earlier_weights "$FINETUNE_FROM" "$FINETUNE_FROM_COMMIT" "$FINETUNE_OUT/start.pt")
-  local worlds=()
-  for seed in $FINETUNE_SEEDS; do
-    for preset in $PRESETS; do
-      simulate "$preset" "$seed" "$CAMPAIGN_SEQUENCES" "$CAMPAIGN_SUBMAPS" \
-        "$DATA/train/${preset}_s$seed"
-      worlds+=(--dataset "$DATA/train/${preset}_s$seed")
-    done
-  done
+  seed_worlds "$FINETUNE_SEEDS" simulate
   for preset in $FINETUNE_VAL_PRESETS; do
     simulate "$preset" 211 2 200 "$DATA/val211"
   done
   $FL train --config config/forestlpr.yaml --set model.depth=4 --set 'model.levels=[2,3,4]' \
     --set model.stem=polar --set model.pooling=rings --set model.whitening=true \
-    --set 'model.heading_shifts=[2.0]' "${worlds[@]}" --val-dataset "$DATA/val211" \
+    --set 'model.heading_shifts=[2.0]' "${WORLDS[@]}" --val-dataset "$DATA/val211" \
     --out "$FINETUNE_OUT" --cache-dir "$CACHE" --init-from "$start" \
     --stage1-steps "$FINETUNE_STEPS" --stage2-steps 0 --loss multi_similarity \
     --batch-size 16 --views-per-place 2 --lr-stage1 2e-5 --positive-iou 0.5 \
