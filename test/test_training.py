@@ -305,6 +305,10 @@ def test_two_stage_run_writes_checkpoints_and_metrics(tmp_path, sequences) -> No
     metrics = json.loads((out / 'metrics.json').read_text())
     assert [e['stage'] for e in metrics['history']] == [1, 2]
     assert all(0.0 <= e['val']['intra_r1'] <= 1.0 for e in metrics['history'])
+    for entry in metrics['history']:  # best.pt is chosen on the three figures, F1 included
+        val = entry['val']
+        three = [val[k] for k in ('intra_r1', 'intra_f1', 'inter_r1') if val[k] is not None]
+        assert val['score'] == pytest.approx(np.mean(three))
     assert metrics['best']['stage'] == 2
     stage1 = load_checkpoint(out / 'stage1.pt')
     assert stage1.config.model.variant == 'single' and stage1.config.bev.num_slices == 1
@@ -689,6 +693,71 @@ def test_place_plans_hold_distinct_places_with_positive_views(sequences) -> None
     assert second in closest
 
 
+def test_neighbours_share_batches_and_rank_behind_positives(sequences) -> None:
+    from forestlpr_ros.training.data import pair_labels
+    from forestlpr_ros.training.loss import (
+        NEIGHBOUR,
+        neighbour_ranking_loss,
+        without_neighbours,
+    )
+
+    config = tiny_training(
+        loss='multi_similarity', batch_size=4, views_per_place=2, neighbour_distance=10.0
+    )
+    data = TrainingSet(sequences, config)
+    xy = data.positions[:, :2]
+    for sample in (0, 5, 30):
+        near = data.neighbour_mask(sample)
+        metres = np.linalg.norm(xy - xy[sample], axis=1)
+        same_env = data.env_ids == data.env_ids[sample]
+        assert np.array_equal(near, same_env & (metres > 10.0) & (metres <= 15.0))
+        assert near.any() and not np.any(near & data.negative_mask(sample))
+    rng = np.random.default_rng(0)
+    descriptors = rng.normal(size=(len(data), 8)).astype(np.float32)
+    descriptors /= np.linalg.norm(descriptors, axis=1, keepdims=True)
+    found = 0
+    for step in range(6):
+        plan = plan_step(data, config, 1, step, descriptors)
+        anchors = plan.indices[:, 0]
+        for r in range(1, anchors.size):
+            assert all(data.apart_mask(int(a))[anchors[r]] for a in anchors[:r])
+        labels = pair_labels(data, plan.indices)
+        flat = plan.indices.reshape(-1)
+        for i in range(flat.size):
+            for j in range(flat.size):
+                if i // 2 == j // 2:
+                    continue
+                expected = 0
+                if data.negative_mask(int(flat[i]))[flat[j]]:
+                    expected = -1
+                elif data.neighbour_mask(int(flat[i]))[flat[j]]:
+                    expected = NEIGHBOUR
+                assert labels[i, j] == expected
+        found += int((labels == NEIGHBOUR).sum())
+        pairs = without_neighbours(torch.from_numpy(labels))
+        assert not torch.any(pairs == NEIGHBOUR)
+        assert torch.equal(
+            pairs[torch.from_numpy(labels) != NEIGHBOUR],
+            torch.from_numpy(labels)[torch.from_numpy(labels) != NEIGHBOUR],
+        )
+    assert found > 0  # the hard-mined places are neighbours at times
+    # anchor 0, positive 1, neighbour 2: the hinge on s_an - s_ap + margin
+    labels = torch.tensor([[0, 1, NEIGHBOUR], [1, 0, 0], [NEIGHBOUR, 0, 0]], dtype=torch.int8)
+    close = _unit(0.0, 0.3, 0.2)
+    loss, violated = neighbour_ranking_loss(close, labels, margin=0.05)
+    s = close @ close.T
+    assert float(loss) == pytest.approx(float(s[0, 2] - s[0, 1] + 0.05), rel=1e-5)
+    assert violated == 1.0
+    ranked, violated = neighbour_ranking_loss(_unit(0.0, 0.1, 1.5), labels, margin=0.05)
+    assert float(ranked) == 0.0 and violated == 0.0
+    none, _ = neighbour_ranking_loss(close, without_neighbours(labels))
+    assert float(none) == 0.0
+    with pytest.raises(BadConfig, match='neighbour_distance'):
+        tiny_training(loss='multi_similarity', neighbour_distance=20.0)
+    with pytest.raises(BadConfig, match='pair loss'):
+        tiny_training(neighbour_distance=10.0)
+
+
 def test_turn_consistency_adds_each_query_turned_and_pulls_it_in(sequences) -> None:
     from forestlpr_ros.training.data import pair_labels
     from forestlpr_ros.training.loss import turn_consistency_loss
@@ -769,12 +838,14 @@ def test_pair_loss_run_with_augmentation_trains_and_resumes_exactly(tmp_path, se
         density_noise=0.1,
         slice_jitter=0.3,
         turn_consistency=0.5,
+        neighbour_distance=10.0,
     )
     training = tiny_training(stage1_steps=2, stage2_steps=2, **levers)
     _trainer(tmp_path, sequences, training, 'straight').run()
     metrics = json.loads((tmp_path / 'straight' / 'metrics.json').read_text())
     assert all(np.isfinite(e['loss']) and e['loss'] > 0 for e in metrics['history'])
     assert all(-1.0 <= e['turn_cos'] <= 1.0 for e in metrics['history'])
+    assert all(0.0 <= e['neighbour_violated'] <= 1.0 for e in metrics['history'])
     resumed = dataclasses.replace(training, num_workers=1)
     assert _trainer(tmp_path, sequences, resumed, 'resumed').run(stop_after=3)['stopped']
     _trainer(tmp_path, sequences, resumed, 'resumed').run(resume=True)

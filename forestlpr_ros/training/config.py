@@ -70,6 +70,16 @@ class TrainingConfig:
     # random yaw, one more view per place (0: off). The pair losses leave a turned copy
     # alone once it is nearer than the hardest negative; this term keeps pulling it in.
     turn_consistency: float = 0.0
+    # neighbours: two places of one environment between neighbour_distance and
+    # negative_distance apart (0: off; such pairs take no part). They share most of a 60 m
+    # submap, yet the evaluation counts a match beyond 3 m as false, and most wrong top-1
+    # answers lie 8-25 m from the query. With it on, the batch admits places that far from
+    # each other (the hard-mined ones then are mostly neighbours) and a ranking term, weight
+    # neighbour_weight, asks each anchor's positives to be nearer by neighbour_margin (in
+    # cosine) than its neighbours; the pair loss treats neighbours as neither.
+    neighbour_distance: float = 0.0
+    neighbour_weight: float = 1.0
+    neighbour_margin: float = 0.05
     # BEV-space augmentation (all off: the shipped recipe). Shifts of up to shift_m metres
     # (the range of positives); a sector of occlusion_deg degrees blanked about the sensor
     # with probability occlusion_probability (a blind sector, people, the robot's body);
@@ -120,6 +130,19 @@ class TrainingConfig:
             not self.turn_consistency or self.loss != 'triplet',
             'turn_consistency needs a pair loss (multi_similarity or infonce)',
         )
+        _check(
+            self.neighbour_distance == 0
+            or self.positive_search_radius < self.neighbour_distance < self.negative_distance,
+            f'neighbour_distance must be 0 (off) or between positive_search_radius '
+            f'({self.positive_search_radius!r}) and negative_distance '
+            f'({self.negative_distance!r}), got {self.neighbour_distance!r}',
+        )
+        _check(
+            not self.neighbour_distance or self.loss != 'triplet',
+            'neighbour_distance needs a pair loss (multi_similarity or infonce)',
+        )
+        _check(self.neighbour_weight >= 0, 'neighbour_weight must be >= 0')
+        _check(self.neighbour_margin >= 0, 'neighbour_margin must be >= 0')
         _check(self.shift_m >= 0, f'shift_m must be >= 0, got {self.shift_m!r}')
         for name in ('occlusion_probability', 'density_dropout', 'slice_jitter'):
             value = getattr(self, name)

@@ -46,6 +46,7 @@ from forestlpr_ros.errors import BadDataset, ForestLPRError
 from forestlpr_ros.io.dataset import sequence_identity
 from forestlpr_ros.training.augment import transform_images
 from forestlpr_ros.training.config import TrainingConfig
+from forestlpr_ros.training.loss import NEIGHBOUR
 from forestlpr_ros.training.overlap import submap_voxel_keys, voxel_iou
 
 logger = logging.getLogger(__name__)
@@ -422,6 +423,26 @@ class TrainingSet:
         distance = np.linalg.norm(self.positions[:, :2] - self.positions[sample, :2], axis=1)
         return other_env | (distance > self.config.negative_distance)
 
+    def apart_mask(self, sample: int) -> np.ndarray:
+        """(N,) bool: samples that may share a pair-loss batch with ``sample`` as another
+        place: its negatives and, with ``neighbour_distance`` on, its neighbours."""
+        if not self.config.neighbour_distance:
+            return self.negative_mask(sample)
+        return self.negative_mask(sample) | self.neighbour_mask(sample)
+
+    def neighbour_mask(self, sample: int) -> np.ndarray:
+        """(N,) bool: samples of ``sample``'s environment more than ``neighbour_distance``
+        and at most ``negative_distance`` away (none when ``neighbour_distance`` is 0)."""
+        if not self.config.neighbour_distance:
+            return np.zeros(len(self), bool)
+        same_env = self.env_ids == self.env_ids[sample]
+        distance = np.linalg.norm(self.positions[:, :2] - self.positions[sample, :2], axis=1)
+        return (
+            same_env
+            & (distance > self.config.neighbour_distance)
+            & (distance <= self.config.negative_distance)
+        )
+
     def slices(self, sample: int, channels: slice) -> np.ndarray:
         """Cached BEV images of ``sample`` as stored: (C, G, G) uint8 or float16."""
         return self.sequences[self.seq_ids[sample]].slices[self.local_ids[sample], channels]
@@ -495,7 +516,8 @@ class StepPlan:
 def pair_labels(data: TrainingSet, indices: np.ndarray) -> np.ndarray:
     """(M, M) int8 labels of the flattened P x K ``indices``: 1 positive pair (same place:
     the place's query and a positive, or two samples positive to each other), -1 negative
-    pair (``data.negative_mask``), 0 neither (the diagonal, a neighbour below the overlap
+    pair (``data.negative_mask``), -2 neighbours (``data.neighbour_mask``, another place not
+    far enough to be a negative), 0 neither (the diagonal, a neighbour below the overlap
     rule)."""
     places, views = indices.shape
     flat = indices.reshape(-1)
@@ -503,6 +525,7 @@ def pair_labels(data: TrainingSet, indices: np.ndarray) -> np.ndarray:
     labels = np.zeros((flat.size, flat.size), np.int8)
     for i, sample in enumerate(flat):
         labels[i, data.negative_mask(int(sample))[flat]] = -1
+        labels[i, data.neighbour_mask(int(sample))[flat] & (group != group[i])] = NEIGHBOUR
         for j in np.flatnonzero(group == group[i]):
             if j == i:
                 continue

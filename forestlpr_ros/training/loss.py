@@ -12,6 +12,10 @@ from __future__ import annotations
 
 import torch
 
+#: Pair label of two places of one environment near enough to share most of their submaps
+#: (``TrainingConfig.neighbour_distance``): only :func:`neighbour_ranking_loss` reads it.
+NEIGHBOUR = -2
+
 
 def cosine_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``1 - a . b`` along the last axis for L2-normalised ``a``, ``b`` (..., D) -> (...)."""
@@ -118,6 +122,30 @@ def info_nce_loss(
     usable = positive & negative.any(dim=1, keepdim=True)
     loss = per_pair[usable].mean() if usable.any() else similarity.sum() * 0.0
     return loss, _pair_stats(similarity, positive, negative, usable)
+
+
+def neighbour_ranking_loss(
+    descriptors: torch.Tensor, labels: torch.Tensor, *, margin: float = 0.05
+) -> tuple[torch.Tensor, float]:
+    """Each anchor's positives nearer than its neighbours (labels ``NEIGHBOUR``) by
+    ``margin`` in cosine: the mean of ``max(0, s_an - s_ap + margin)`` over every (anchor,
+    positive, neighbour) triple of the batch, and the fraction of them still violated.
+    Zero where the batch holds no such triple."""
+    pair_labels_valid(labels)
+    similarity = descriptors @ descriptors.T
+    positive = labels > 0
+    neighbour = labels == NEIGHBOUR
+    triples = positive[:, :, None] & neighbour[:, None, :]
+    if not triples.any():
+        return similarity.sum() * 0.0, 0.0
+    hinge = torch.relu(similarity[:, None, :] - similarity[:, :, None] + margin)
+    violated = float(((hinge.detach() > 0) & triples).sum()) / float(triples.sum())
+    return hinge[triples].mean(), violated
+
+
+def without_neighbours(labels: torch.Tensor) -> torch.Tensor:
+    """The labels the pair losses read: neighbours count as neither (0)."""
+    return torch.where(labels == NEIGHBOUR, torch.zeros_like(labels), labels)
 
 
 def turn_consistency_loss(descriptors: torch.Tensor) -> torch.Tensor:

@@ -156,10 +156,11 @@ def plan_places(
     """P places x K views for a loss over every pair: indices (P, K), angles, seeds.
 
     Each row is a place: a query and ``K - 1`` of its positives (uniform, repeated where it
-    has fewer). Every place is a negative of all places before it, so the batch's places
-    are distinct. Once descriptors exist, every second place is drawn among the
-    ``mining_pool`` queries most similar to the previous place: the batch then holds hard
-    negative pairs for every anchor's loss, not only random ones. With
+    has fewer). Every place is a negative (or, with ``neighbour_distance``, a neighbour) of
+    all places before it, so the batch's places are distinct. Once descriptors exist, every
+    second place is drawn among the ``mining_pool`` queries most similar to the previous
+    place: the batch then holds hard negative pairs for every anchor's loss, not only random
+    ones. With
     ``turn_consistency`` a last column repeats each place's query (its own turn and
     augmentation seed).
     """
@@ -180,7 +181,7 @@ def plan_places(
         positives = data.positives[anchor]
         rows[r, 0] = anchor
         rows[r, 1:] = rng.choice(positives, views - 1, replace=positives.size < views - 1)
-        allowed &= data.negative_mask(anchor)
+        allowed &= data.apart_mask(anchor)
     if config.turn_consistency:
         rows = np.concatenate([rows, rows[:, :1]], axis=1)
     angles, seeds = _angles_and_seeds(rng, config, rows.shape)

@@ -60,8 +60,10 @@ from forestlpr_ros.training.data import (
 from forestlpr_ros.training.loss import (
     info_nce_loss,
     multi_similarity_loss,
+    neighbour_ranking_loss,
     triplet_loss,
     turn_consistency_loss,
+    without_neighbours,
 )
 from forestlpr_ros.training.mining import (
     autocast,
@@ -618,12 +620,19 @@ class Trainer:
         """The configured loss of one step's descriptors (M, D)."""
         cfg = self.training
         if cfg.pair_loss:
+            pairs = without_neighbours(labels)
             if cfg.loss == 'multi_similarity':
                 loss, stats = multi_similarity_loss(
-                    descriptors, labels, alpha=cfg.ms_alpha, beta=cfg.ms_beta, base=cfg.ms_base
+                    descriptors, pairs, alpha=cfg.ms_alpha, beta=cfg.ms_beta, base=cfg.ms_base
                 )
             else:
-                loss, stats = info_nce_loss(descriptors, labels, temperature=cfg.temperature)
+                loss, stats = info_nce_loss(descriptors, pairs, temperature=cfg.temperature)
+            if cfg.neighbour_distance:
+                ranked, violated = neighbour_ranking_loss(
+                    descriptors, labels, margin=cfg.neighbour_margin
+                )
+                stats['neighbour_violated'] = violated
+                loss = loss + cfg.neighbour_weight * ranked
             if cfg.turn_consistency:
                 places = descriptors.reshape(-1, cfg.views_in_batch, descriptors.shape[-1])
                 turned = turn_consistency_loss(places)
@@ -642,8 +651,9 @@ class Trainer:
         entry['steps'] += 1
         entry['loss_sum'] += loss
         entry['active_sum'] += stats['active']
-        if 'turn_cos' in stats:
-            entry['turn_cos_sum'] = entry.get('turn_cos_sum', 0.0) + stats['turn_cos']
+        for name in ('turn_cos', 'neighbour_violated'):
+            if name in stats:
+                entry[f'{name}_sum'] = entry.get(f'{name}_sum', 0.0) + stats[name]
         entry['step'] = step
         entry['lr'] = stats['lr']
         entry['wall_s'] = round(self._wall_before + time.monotonic() - self._started, 1)
@@ -655,8 +665,9 @@ class Trainer:
         entry['closed'] = True
         entry['loss'] = entry['loss_sum'] / max(entry['steps'], 1)
         entry['active'] = entry['active_sum'] / max(entry['steps'], 1)
-        if 'turn_cos_sum' in entry:
-            entry['turn_cos'] = entry['turn_cos_sum'] / max(entry['steps'], 1)
+        for name in ('turn_cos', 'neighbour_violated'):
+            if f'{name}_sum' in entry:
+                entry[name] = entry[f'{name}_sum'] / max(entry['steps'], 1)
         entry['epoch'] = sum(1 for e in self.history if e.get('stage') == stage)
         if not self.dist.is_main:
             return
@@ -664,14 +675,19 @@ class Trainer:
         val = self.validate(model, stage)
         val['seconds'] = round(time.monotonic() - t0, 1)
         entry['val'] = val
+        extras = ''.join(
+            f' {label} {entry[name]:.3f}'
+            for name, label in (('turn_cos', 'turned cos'), ('neighbour_violated', 'neighbours'))
+            if name in entry
+        )
         logger.info(
             'stage %d step %d: loss %.4f active %.2f%s val %s',
             stage,
             step,
             entry['loss'],
             entry['active'],
-            f' turned cos {entry["turn_cos"]:.3f}' if 'turn_cos' in entry else '',
-            {k: val.get(k) for k in ('score', 'intra_r1', 'inter_r1')},
+            extras,
+            {k: val.get(k) for k in ('score', 'intra_r1', 'intra_f1', 'inter_r1')},
         )
         if (
             stage == self.final_stage()
@@ -748,7 +764,9 @@ def validation_metrics(
 ) -> dict[str, Any]:
     """The Wild-Places protocol on cached sequences: intra R@1 and max F1 per sequence,
     inter R@1 and MRR per environment (every ordered pair of its sequences, top 25);
-    ``score`` is the mean of the intra and inter mean R@1 (whichever exist)."""
+    ``score`` (what picks ``best.pt``) is the mean of intra mean R@1, intra mean max F1 and
+    inter mean R@1 (whichever exist): the three figures the descriptor is judged on. Until
+    session 14 it left out the F1, and a run could climb on recall while its F1 fell."""
     from forestlpr_ros.evaluation import metrics
 
     if not sequences:
@@ -785,12 +803,13 @@ def validation_metrics(
         if averaged['r1'] is not None:
             inter[env] = {'r1': averaged['r1'], 'mrr': averaged['mrr']}
     intra_r1 = float(np.mean([v['r1'] for v in intra.values()])) if intra else None
+    intra_f1 = float(np.nanmean([v['f1'] for v in intra.values()])) if intra else None
     inter_r1 = float(np.mean([v['r1'] for v in inter.values()])) if inter else None
-    parts = [v for v in (intra_r1, inter_r1) if v is not None]
+    parts = [v for v in (intra_r1, intra_f1, inter_r1) if v is not None and np.isfinite(v)]
     return {
         'score': float(np.mean(parts)) if parts else None,
         'intra_r1': intra_r1,
-        'intra_f1': float(np.mean([v['f1'] for v in intra.values()])) if intra else None,
+        'intra_f1': intra_f1,
         'inter_r1': inter_r1,
         'intra': intra,
         'inter': inter,
