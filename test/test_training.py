@@ -1356,3 +1356,24 @@ def test_model_settings_change_test_time_options_only_and_keep_the_weights(
     assert main(bad) == 2
     assert load_checkpoint(out).config.model.heading_shifts == (2.0,)  # nothing written
     assert main(['--checkpoint', str(teacher_path), '--set', 'nonsense', '--out', str(out)]) == 2
+
+
+def test_error_breakdown_bins_wrong_answers_by_metres() -> None:
+    from forestlpr_ros.training.errors import sequence_errors, similarity_by_distance
+
+    xy = np.array([[0, 0], [10, 0], [20, 0], [0.5, 0], [10.5, 0], [30, 0]], float)
+    stamps = np.array([0, 10, 20, 40, 50, 60], float)
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(6, 4))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d[3] = 0.9 * d[1] + 0.1 * d[0]  # the revisit of submap 0 looks like submap 1, 9.5 m off
+    d[4] = d[1] + 0.05 * d[4]  # the revisit of submap 1 finds it
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    out = sequence_errors(d, xy, stamps, time_window_s=30.0)
+    assert (out['revisits'], out['queries'], out['r1']) == (2, 3, 0.5)
+    assert out['missed_revisits_by_m']['8-15 m'] == 1
+    assert sum(out['missed_revisits_by_m'].values()) == 1
+    assert out['neighbour_nearer'] == 0.5  # query 3 has submap 1 nearer; query 4 does not
+    pairs = similarity_by_distance(d, xy, stamps, 30.0)
+    assert sum(len(v) for v in pairs.values()) == 6  # pairs more than 30 s apart, once each
+    assert pairs['0-3 m'] == pytest.approx([float(d[0] @ d[3]), float(d[1] @ d[4])])
