@@ -62,6 +62,8 @@ model:
   heading_centre: true
   heading_shifts:
   - 2.0
+  ring_spectrum: 0.0
+  ring_spectrum_harmonics: 6
 database:
   index: flat
   hnsw_m: 32

@@ -205,6 +205,13 @@ class ModelConfig:
     polar image's centre (and the descriptor) more than anything else between two visits.
     ``heading_centre`` false leaves the unmoved BEV out of that mean (2 n passes): copies
     spread along the path then sample it evenly without weighting its middle twice.
+    ``ring_spectrum`` w > 0 (``pooling='rings'``): the descriptor is the pooled one (weight
+    ``1 - w``) beside the ring spectra of the patch tokens (weight ``w``): per ring and
+    reduced channel the magnitudes of circular harmonics 0..``ring_spectrum_harmonics`` over
+    the sectors, averaged over the copies like the rest (see RingPooling.spectrum). GeM
+    forgets where things are; the spectra keep how each ring's content is laid out around
+    the sensor, and a yaw by whole sectors still changes nothing. D grows by rings x
+    (harmonics + 1) x the reduced channels.
     """
 
     WHERE: ClassVar[str] = 'model'
@@ -246,6 +253,12 @@ class ModelConfig:
     heading_centre: bool = setting(
         True, '', 'with heading_shifts: the unmoved BEV is one of the averaged copies'
     )
+    ring_spectrum: float = setting(
+        0.0, '[0, 1)', 'weight of the ring spectra of the tokens in the descriptor (0: off)'
+    )
+    ring_spectrum_harmonics: int = setting(
+        6, '[0, 64]', 'with ring_spectrum: the circular harmonics 0..K kept per ring'
+    )
 
     def __post_init__(self) -> None:
         self.levels = tuple(self.levels)
@@ -277,6 +290,16 @@ class ModelConfig:
             "model.yaw_phases > 1 needs model.stem 'polar' (its phases are of a sector)",
         )
         sectors = self.image_size // self.patch_size
+        require(
+            self.ring_spectrum == 0 or self.pooling == 'rings',
+            "model.ring_spectrum needs model.pooling 'rings' (it reads the ring summaries' "
+            'reduced tokens)',
+        )
+        require(
+            self.ring_spectrum == 0 or self.ring_spectrum_harmonics <= sectors // 2,
+            f'model.ring_spectrum_harmonics must be at most half the {sectors} sectors, got '
+            f'{self.ring_spectrum_harmonics!r}',
+        )
         require(
             self.canonical_yaw == 0
             or (self.stem == 'polar' and sectors % self.canonical_yaw == 0),

@@ -7,7 +7,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from forestlpr_ros.config import ModelConfig
+from forestlpr_ros.config import ForestLPRConfig, ModelConfig
 from forestlpr_ros.errors import BadConfig
 from forestlpr_ros.model.network import (
     GeM,
@@ -425,6 +425,49 @@ def test_heading_shifts_average_the_whitened_descriptors_of_moved_copies():
             tiny(heading_shifts=bad)
     with pytest.raises(BadConfig, match='heading_centre'):
         tiny(heading_centre=False)
+
+
+def test_ring_spectrum_sits_beside_the_pooled_descriptor_and_ignores_whole_sectors():
+    """``model.ring_spectrum`` w: the descriptor is the pooled one times sqrt(1 - w) beside
+    the unit ring spectra of the tokens times sqrt(w), both averaged over the heading copies;
+    D grows by rings x (harmonics + 1) x the reduced channels; the same weights give the
+    pooled part unchanged; a quarter turn (whole sectors) changes nothing."""
+    from forestlpr_ros.model.checkpoint import descriptor_identity
+    from forestlpr_ros.training.trainer import transfer_weights
+
+    common = dict(stem='polar', pooling='rings', heading_shifts=(2.0,))
+    plain = build_model(tiny('single', **common), 5, seed=0).eval()
+    spectral_config = tiny('single', ring_spectrum=0.6, ring_spectrum_harmonics=2, **common)
+    spectral = build_model(spectral_config, 5, seed=1).eval()
+    slices = F.avg_pool2d(bev_batch(3, 5, 32), 3, 1, 1) * 5.0
+    with torch.no_grad():
+        plain.azimuth_bias.azimuth.normal_(0.0, 1.0)
+        plain.ring_projection.weight.normal_(0.0, 1.0)
+        transfer_weights(plain, spectral)
+        out = spectral(slices)
+        reduced = plain.ring_pooling.reduce.out_features
+        assert spectral.output_dim == 16 + 4 * 3 * reduced == out.shape[1]
+        torch.testing.assert_close(out.norm(dim=-1), torch.ones(3), rtol=0, atol=1e-5)
+        torch.testing.assert_close(out[:, :16], plain(slices) * math.sqrt(0.4), rtol=0, atol=1e-6)
+        spectra = out[:, 16:] / math.sqrt(0.6)
+        torch.testing.assert_close(spectra.norm(dim=-1), torch.ones(3), rtol=0, atol=1e-5)
+        # without the heading copies (which move along the sensor's own x axis), a quarter
+        # turn is a whole number of sectors
+        still_config = tiny(
+            'single', stem='polar', pooling='rings', ring_spectrum=0.6, ring_spectrum_harmonics=2
+        )
+        still = build_model(still_config, 5, seed=2).eval()
+        transfer_weights(plain, still)
+        turned = torch.rot90(slices, 1, dims=(2, 3))
+        torch.testing.assert_close(still(turned), still(slices), rtol=0, atol=2e-5)
+    # off, it leaves the descriptor identity of earlier databases alone
+    assert descriptor_identity(ForestLPRConfig()) == descriptor_identity(
+        ForestLPRConfig(model=ModelConfig(ring_spectrum=0.0))
+    )
+    with pytest.raises(BadConfig, match='ring_spectrum'):
+        tiny('single', stem='polar', ring_spectrum=0.5)
+    with pytest.raises(BadConfig, match='ring_spectrum_harmonics'):
+        tiny('single', ring_spectrum=0.5, ring_spectrum_harmonics=3, **common)
 
 
 def test_polar_image_rows_are_rings_and_a_turn_shifts_its_columns():

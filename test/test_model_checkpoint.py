@@ -87,14 +87,16 @@ def test_identity_depends_on_config_and_weights(config):
 
 
 def test_a_later_setting_at_its_neutral_value_keeps_the_identity_of_saved_maps(config):
-    """``model.heading_shifts`` and ``heading_centre`` came after databases were saved: at
-    their neutral values the identity is the one computed without them (those maps keep
-    loading); set, the descriptor differs."""
+    """``model.heading_shifts``, ``heading_centre`` and the ring spectrum came after
+    databases were saved: at their neutral values the identity is the one computed without
+    them (those maps keep loading); set, the descriptor differs."""
     from forestlpr_ros.config import config_hash, to_dict
+    from forestlpr_ros.model.checkpoint import LATER_MODEL_SETTINGS
 
     model = build_model(config.model, 5, seed=0)
     sections = [to_dict(config.preprocess), to_dict(config.bev), to_dict(config.model)]
-    del sections[2]['heading_shifts'], sections[2]['heading_centre']
+    for key in LATER_MODEL_SETTINGS:
+        del sections[2][key]
     assert descriptor_identity(config).split('-')[0] == config_hash(*sections)
     shifted = with_overrides(config, {'model.heading_shifts': [2.0]})
     assert descriptor_identity(shifted, model) != descriptor_identity(config, model)

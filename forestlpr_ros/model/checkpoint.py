@@ -44,7 +44,12 @@ DESCRIPTOR_SECTIONS = ('preprocess', 'bev', 'model')
 DIGEST_CHARS = 16
 #: Model settings added after databases were saved, left out of the descriptor identity while
 #: at these values (where the descriptor is what it was before they existed).
-LATER_MODEL_SETTINGS: dict[str, Any] = {'heading_shifts': [], 'heading_centre': True}
+LATER_MODEL_SETTINGS: dict[str, Any] = {
+    'heading_shifts': [],
+    'heading_centre': True,
+    'ring_spectrum': 0.0,
+    'ring_spectrum_harmonics': 6,
+}
 
 
 def weights_digest(weights: nn.Module | dict[str, torch.Tensor]) -> str:

@@ -169,6 +169,20 @@ class RingPooling(nn.Module):
             parts.append(magnitude.flatten(2))
         return torch.cat(parts, dim=-1).flatten(1)
 
+    def spectrum_dim(self, harmonics: int) -> int:
+        return self.rings * (harmonics + 1) * self.reduce.out_features
+
+    def spectrum(self, patches: torch.Tensor, harmonics: int) -> torch.Tensor:
+        """``(B, R * S, F)`` -> ``(B, R * (K + 1) * E)`` unit rows: per ring and reduced
+        channel the magnitudes of circular harmonics 0..K over the sectors. The mean and the
+        first harmonics above summarise a ring; the higher ones keep how its content is laid
+        out around the sensor (trunks every 60 degrees or one cluster), which tells apart two
+        places of one forest a few metres apart, where GeM sees the same trees."""
+        batch = patches.shape[0]
+        x = self.reduce(patches).reshape(batch, self.rings, self.sectors, -1)
+        spectra = torch.fft.rfft(x.float(), dim=2)[:, :, : harmonics + 1].abs()
+        return F.normalize(spectra.flatten(1), dim=-1).to(patches.dtype)
+
 
 def merge_slices(slices: torch.Tensor) -> torch.Tensor:
     """``(B, S, H, W)`` -> ``(B, 1, H, W)``: per-pixel max over slices, min-max to [0, 1].
@@ -454,6 +468,9 @@ class ForestLPR(nn.Module):
 
     @property
     def output_dim(self) -> int:
+        if self.config.ring_spectrum and self.ring_pooling is not None:
+            harmonics = self.config.ring_spectrum_harmonics
+            return self.config.output_dim + self.ring_pooling.spectrum_dim(harmonics)
         return self.config.output_dim
 
     @property
@@ -555,10 +572,21 @@ class ForestLPR(nn.Module):
         copies = slices.shape[0]
         tokens = self.tokens(self.images(slices))
         tokens = tokens.reshape(copies, -1, *tokens.shape[1:])
-        descriptor = self.aggregate(self.fuse(tokens), phases)
+        fused = self.fuse(tokens)
+        descriptor = self.aggregate(fused, phases)
         if copies // phases > batch:
             descriptor = descriptor.reshape(-1, batch, descriptor.shape[-1]).sum(dim=0)
             descriptor = F.normalize(descriptor, dim=-1)
+        weight = self.config.ring_spectrum
+        if weight and self.ring_pooling is not None:
+            harmonics = self.config.ring_spectrum_harmonics
+            spectrum = self.ring_pooling.spectrum(fused[:, 2:], harmonics)
+            if copies > batch:  # every heading copy and phase, like the pooled part
+                spectrum = spectrum.reshape(-1, batch, spectrum.shape[-1]).sum(dim=0)
+                spectrum = F.normalize(spectrum, dim=-1)
+            descriptor = torch.cat(
+                [descriptor * math.sqrt(1.0 - weight), spectrum * math.sqrt(weight)], dim=-1
+            )
         return descriptor
 
     def heading_copies(self, slices: torch.Tensor) -> torch.Tensor:

@@ -23,7 +23,14 @@ from typing import Any
 
 from forestlpr_ros.errors import BadConfig, ForestLPRError
 
-TEST_TIME_SETTINGS = ('canonical_yaw', 'heading_centre', 'heading_shifts', 'yaw_phases')
+TEST_TIME_SETTINGS = (
+    'canonical_yaw',
+    'heading_centre',
+    'heading_shifts',
+    'ring_spectrum',
+    'ring_spectrum_harmonics',
+    'yaw_phases',
+)
 
 
 def with_model_settings(checkpoint: str | Path, changes: dict[str, Any], out: str | Path) -> str:
