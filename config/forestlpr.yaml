@@ -62,7 +62,7 @@ model:
   heading_centre: true
   heading_shifts:
   - 2.0
-  ring_spectrum: 0.7
+  ring_spectrum: 0.0
   ring_spectrum_harmonics: 6
 database:
   index: flat

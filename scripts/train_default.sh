@@ -297,7 +297,6 @@ FINETUNE_SEEDS=${FINETUNE_SEEDS:-"101 102 103"}
 FINETUNE_STEPS=${FINETUNE_STEPS:-600}
 FINETUNE_VAL_PRESETS=${FINETUNE_VAL_PRESETS:-"karawatha anymal venman"}
 FINETUNE_OUT=${FINETUNE_OUT:-$RUNS/finetune}
-RING_SPECTRUM=${RING_SPECTRUM:-0.7}
 
 finetune() {
   mkdir -p "$FINETUNE_OUT"
@@ -317,10 +316,6 @@ finetune() {
     --mining-refresh-steps 100 --train-set mining_max_samples=600 --checkpoint-every 25 \
     --steps-per-epoch 50 --val-time-window-s "$TIME_WINDOW_S" --threads 2 --shift-m 1.5 \
     --occlusion-probability 0.3 --density-dropout 0.05 --resume
-  # session 14: the same weights with the ring spectra of their tokens beside the pooled
-  # descriptor (weight 0.7, chosen on the validation worlds; no training)
-  $PY -m forestlpr_ros.training.settings --checkpoint "$FINETUNE_OUT/best.pt" \
-    --set ring_spectrum="$RING_SPECTRUM" --out "$FINETUNE_OUT/shipped.pt"
 }
 
 train() {

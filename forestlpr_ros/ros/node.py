@@ -284,7 +284,7 @@ class LprNode(Node):
         detector = LoopClosureDetector(config, checkpoint=loaded)
         self.get_logger().info(
             f'checkpoint {str(checkpoint_path)!r}: model {config.model.variant!r} '
-            f'{config.model.embed_dim}x{config.model.depth}, D={config.model.output_dim}, '
+            f'{config.model.embed_dim}x{config.model.depth}, D={detector.dim}, '
             f'input {config.model.image_size}px, threshold {config.policy.distance_threshold}'
         )
         return config, detector
