@@ -1,5 +1,6 @@
 """Same weights, other test-time model settings: a checkpoint's ``model.heading_shifts``,
-``model.yaw_phases`` or ``model.canonical_yaw`` changed without retraining.
+``model.yaw_phases``, ``model.canonical_yaw`` or ``model.ring_spectrum`` changed without
+retraining.
 
 These settings only decide which copies of a BEV the network reads and how their descriptors
 are combined, so trained weights serve any of them; what changes is the descriptor (and its
