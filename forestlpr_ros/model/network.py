@@ -548,9 +548,7 @@ class ForestLPR(nn.Module):
             rings = F.normalize(self.ring_pooling(tokens[:, 2:]), dim=-1)
             descriptor = descriptor + self.ring_projection(rings)
         descriptor = F.normalize(descriptor, dim=-1)
-        if phases > 1:
-            descriptor = descriptor.reshape(phases, -1, descriptor.shape[-1]).sum(dim=0)
-            descriptor = F.normalize(descriptor, dim=-1)
+        descriptor = mean_of_copies(descriptor, descriptor.shape[0] // phases)
         if self.config.whitening:
             whitened = (descriptor - self.whitening_mean.to(descriptor.dtype)) @ (
                 self.whitening_matrix.to(descriptor.dtype).T
@@ -574,16 +572,12 @@ class ForestLPR(nn.Module):
         tokens = tokens.reshape(copies, -1, *tokens.shape[1:])
         fused = self.fuse(tokens)
         descriptor = self.aggregate(fused, phases)
-        if copies // phases > batch:
-            descriptor = descriptor.reshape(-1, batch, descriptor.shape[-1]).sum(dim=0)
-            descriptor = F.normalize(descriptor, dim=-1)
+        descriptor = mean_of_copies(descriptor, batch)
         weight = self.config.ring_spectrum
         if weight and self.ring_pooling is not None:
             harmonics = self.config.ring_spectrum_harmonics
-            spectrum = self.ring_pooling.spectrum(fused[:, 2:], harmonics)
-            if copies > batch:  # every heading copy and phase, like the pooled part
-                spectrum = spectrum.reshape(-1, batch, spectrum.shape[-1]).sum(dim=0)
-                spectrum = F.normalize(spectrum, dim=-1)
+            # every heading copy and phase, like the pooled part
+            spectrum = mean_of_copies(self.ring_pooling.spectrum(fused[:, 2:], harmonics), batch)
             descriptor = torch.cat(
                 [descriptor * math.sqrt(1.0 - weight), spectrum * math.sqrt(weight)], dim=-1
             )
@@ -612,6 +606,15 @@ class ForestLPR(nn.Module):
             )
             copies.append(transform_images(slices, angles).clamp(0.0, 1.0))
         return torch.cat(copies)
+
+
+def mean_of_copies(descriptors: torch.Tensor, batch: int) -> torch.Tensor:
+    """``(Q B, D)`` unit rows of Q copy-major copies of B submaps -> ``(B, D)``: the
+    normalised sum over the copies (the rows themselves when there is one copy)."""
+    if descriptors.shape[0] == batch:
+        return descriptors
+    summed = descriptors.reshape(-1, batch, descriptors.shape[-1]).sum(dim=0)
+    return F.normalize(summed, dim=-1)
 
 
 def build_model(config: ModelConfig, num_slices: int, seed: int | None = None) -> ForestLPR:

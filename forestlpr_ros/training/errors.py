@@ -104,14 +104,12 @@ def checkpoint_errors(
     """``{'sequences': {label: sequence_errors}, 'similarity_by_m': {bin: {pairs,
     quartiles}}}`` for a checkpoint on the cached worlds under ``dataset``."""
     from forestlpr_ros.model.checkpoint import load_checkpoint
-    from forestlpr_ros.training.data import load_cached_dataset
-    from forestlpr_ros.training.heldout import cache_config, checkpoint_channels
+    from forestlpr_ros.training.heldout import cached_worlds, checkpoint_channels
     from forestlpr_ros.training.trainer import _describe_array
 
     loaded = load_checkpoint(checkpoint)
-    base = cache_config(loaded.config)
+    base, sequences = cached_worlds(loaded, dataset, cache_dir)
     channels = checkpoint_channels(loaded.config, base)
-    sequences = load_cached_dataset(dataset, base, cache_dir, voxel_size=2.0)
     per_sequence, pooled = {}, {label: [] for label in _bin_labels()}
     for sequence in sequences:
         descriptors = _describe_array(loaded.model, sequence.slices, channels)

@@ -48,6 +48,22 @@ def cache_config(config: ForestLPRConfig) -> ForestLPRConfig:
     return config
 
 
+def cached_worlds(
+    checkpoint: Any,
+    dataset: str | list[str],
+    cache_dir: str,
+    workers: int = 1,
+    progress: bool = False,
+) -> tuple[ForestLPRConfig, list]:
+    """The cache configuration of a loaded checkpoint and the cached sequences under
+    ``dataset`` (built first where missing)."""
+    base = cache_config(checkpoint.config)
+    sequences = load_cached_dataset(
+        dataset, base, cache_dir, voxel_size=2.0, workers=workers, progress=progress
+    )
+    return base, sequences
+
+
 def score_checkpoints(
     checkpoints: list[str],
     dataset: str | list[str],
@@ -67,10 +83,7 @@ def score_checkpoints(
     from forestlpr_ros.training.trainer import validation_metrics
 
     loaded = [load_checkpoint(path) for path in checkpoints]
-    base = cache_config(loaded[0].config)
-    sequences = load_cached_dataset(
-        dataset, base, cache_dir, voxel_size=2.0, workers=workers, progress=progress
-    )
+    base, sequences = cached_worlds(loaded[0], dataset, cache_dir, workers, progress)
     bf16 = bf16_available(torch.device('cpu'))
     out = {}
     for path, checkpoint in zip(checkpoints, loaded):
