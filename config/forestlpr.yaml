@@ -64,6 +64,7 @@ model:
   - 2.0
   ring_spectrum: 0.0
   ring_spectrum_harmonics: 6
+  ring_spectrum_dim: 0
 database:
   index: flat
   hnsw_m: 32

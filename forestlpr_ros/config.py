@@ -211,7 +211,9 @@ class ModelConfig:
     the sectors, averaged over the copies like the rest (see RingPooling.spectrum). GeM
     forgets where things are; the spectra keep how each ring's content is laid out around
     the sensor, and a yaw by whole sectors still changes nothing. D grows by rings x
-    (harmonics + 1) x the reduced channels.
+    (harmonics + 1) x the reduced channels, or by ``ring_spectrum_dim`` when the spectra are
+    projected on that many learned axes (a linear head fitted on training worlds after
+    training, forestlpr_ros.training.spectrum_head; identity-like until fitted).
     """
 
     WHERE: ClassVar[str] = 'model'
@@ -259,6 +261,11 @@ class ModelConfig:
     ring_spectrum_harmonics: int = setting(
         6, '[0, 64]', 'with ring_spectrum: the circular harmonics 0..K kept per ring'
     )
+    ring_spectrum_dim: int = setting(
+        0,
+        '[0, 16384]',
+        'with ring_spectrum: learned axes the spectra are projected on (0: raw)',
+    )
 
     def __post_init__(self) -> None:
         self.levels = tuple(self.levels)
@@ -294,6 +301,10 @@ class ModelConfig:
             self.ring_spectrum == 0 or self.pooling == 'rings',
             "model.ring_spectrum needs model.pooling 'rings' (it reads the ring summaries' "
             'reduced tokens)',
+        )
+        require(
+            self.ring_spectrum_dim == 0 or self.ring_spectrum > 0,
+            'model.ring_spectrum_dim needs model.ring_spectrum > 0 (it projects the spectra)',
         )
         require(
             self.ring_spectrum == 0 or self.ring_spectrum_harmonics <= sectors // 2,

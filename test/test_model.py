@@ -470,6 +470,40 @@ def test_ring_spectrum_sits_beside_the_pooled_descriptor_and_ignores_whole_secto
         tiny('single', ring_spectrum=0.5, ring_spectrum_harmonics=3, **common)
 
 
+def test_ring_spectrum_head_projects_the_spectra_as_the_fit_computes_them():
+    """``model.ring_spectrum_dim`` P: the spectrum part is the unit projection of the raw
+    spectra on the head's P axes (plus its bias), D = output_dim + P; the fitting tool's
+    ``combined`` of the describing model's [pooled, raw spectra] gives the same descriptor;
+    a turn by whole sectors still changes nothing; the head needs the spectra on."""
+    from forestlpr_ros.training.spectrum_head import combined, describing_config
+    from forestlpr_ros.training.trainer import rebuilt
+
+    common = dict(stem='polar', pooling='rings', ring_spectrum=0.7, ring_spectrum_harmonics=2)
+    headed = build_model(tiny('single', ring_spectrum_dim=6, **common), 5, seed=0).eval()
+    raw_dim = headed.ring_pooling.spectrum_dim(2)
+    with torch.no_grad():
+        headed.azimuth_bias.azimuth.normal_(0.0, 1.0)
+        headed.spectrum_projection.normal_(0.0, 1.0)
+        headed.spectrum_bias.normal_(0.0, 0.1)
+    assert headed.spectrum_projection.shape == (6, raw_dim)
+    slices = F.avg_pool2d(bev_batch(3, 5, 32), 3, 1, 1) * 5.0
+    describing = rebuilt(headed, describing_config(headed.config), 5).eval()
+    with torch.no_grad():
+        out = headed(slices)
+        assert headed.output_dim == 16 + 6 == out.shape[1]
+        torch.testing.assert_close(out.norm(dim=-1), torch.ones(3), rtol=0, atol=1e-5)
+        parts = describing(slices) * math.sqrt(2.0)
+        assert parts.shape[1] == 16 + raw_dim
+        expected = combined(
+            parts[:, :16], parts[:, 16:], headed.spectrum_projection, headed.spectrum_bias, 0.7
+        )
+        torch.testing.assert_close(out, expected, rtol=0, atol=1e-5)
+        turned = torch.rot90(slices, 1, dims=(2, 3))
+        torch.testing.assert_close(headed(turned), out, rtol=0, atol=2e-5)
+    with pytest.raises(BadConfig, match='ring_spectrum_dim'):
+        tiny('single', stem='polar', pooling='rings', ring_spectrum_dim=6)
+
+
 def test_polar_image_rows_are_rings_and_a_turn_shifts_its_columns():
     from forestlpr_ros.model.network import PolarStem
 

@@ -49,6 +49,7 @@ LATER_MODEL_SETTINGS: dict[str, Any] = {
     'heading_centre': True,
     'ring_spectrum': 0.0,
     'ring_spectrum_harmonics': 6,
+    'ring_spectrum_dim': 0,
 }
 
 

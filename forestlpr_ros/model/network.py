@@ -461,6 +461,12 @@ class ForestLPR(nn.Module):
                 self.ring_pooling.output_dim, config.output_dim, bias=False
             )
             nn.init.zeros_(self.ring_projection.weight)
+        if config.ring_spectrum_dim and self.ring_pooling is not None:
+            # fitted after training (forestlpr_ros.training.spectrum_head); until then the
+            # first ring_spectrum_dim spectrum values
+            raw = self.ring_pooling.spectrum_dim(config.ring_spectrum_harmonics)
+            self.register_buffer('spectrum_projection', torch.eye(config.ring_spectrum_dim, raw))
+            self.register_buffer('spectrum_bias', torch.zeros(config.ring_spectrum_dim))
         if config.whitening:
             # fitted after training (forestlpr_ros.training.whitening); identity until then
             self.register_buffer('whitening_mean', torch.zeros(config.output_dim))
@@ -468,10 +474,16 @@ class ForestLPR(nn.Module):
 
     @property
     def output_dim(self) -> int:
-        if self.config.ring_spectrum and self.ring_pooling is not None:
-            harmonics = self.config.ring_spectrum_harmonics
-            return self.config.output_dim + self.ring_pooling.spectrum_dim(harmonics)
-        return self.config.output_dim
+        return self.config.output_dim + self.spectrum_dim
+
+    @property
+    def spectrum_dim(self) -> int:
+        """The length of the descriptor's ring-spectrum part (0 without one)."""
+        if not self.config.ring_spectrum or self.ring_pooling is None:
+            return 0
+        if self.config.ring_spectrum_dim:
+            return self.config.ring_spectrum_dim
+        return self.ring_pooling.spectrum_dim(self.config.ring_spectrum_harmonics)
 
     @property
     def num_patches(self) -> int:
@@ -578,10 +590,20 @@ class ForestLPR(nn.Module):
             harmonics = self.config.ring_spectrum_harmonics
             # every heading copy and phase, like the pooled part
             spectrum = mean_of_copies(self.ring_pooling.spectrum(fused[:, 2:], harmonics), batch)
+            if self.config.ring_spectrum_dim:
+                spectrum = self.project_spectrum(spectrum)
             descriptor = torch.cat(
                 [descriptor * math.sqrt(1.0 - weight), spectrum * math.sqrt(weight)], dim=-1
             )
         return descriptor
+
+    def project_spectrum(self, spectrum: torch.Tensor) -> torch.Tensor:
+        """Unit raw ring spectra ``(B, K)`` -> unit ``(B, ring_spectrum_dim)`` on the learned
+        axes: far fewer values for the database to store and search, and axes chosen so that
+        places of one forest a few metres apart differ (see training.spectrum_head)."""
+        dtype = spectrum.dtype
+        projected = spectrum @ self.spectrum_projection.to(dtype).T + self.spectrum_bias.to(dtype)
+        return F.normalize(projected, dim=-1)
 
     def heading_copies(self, slices: torch.Tensor) -> torch.Tensor:
         """``(B, S, G, G)`` -> ``(Q B, S, G, G)``: the slices, then moved by + and - each of

@@ -1,0 +1,377 @@
+"""Fit a checkpoint's ring-spectrum head: the spectra projected on a few learned axes.
+
+The ring spectra of the tokens (``model.ring_spectrum``) tell apart places of one forest a
+few metres apart, where the pooled descriptor sees the same trees, but raw they are 2688
+values per submap: five times the pooled descriptor, as slow to search and as large to
+store. The network was trained on other worlds as negatives: what it knows is which forest,
+not where in it. This fits a linear map of the spectra to ``--dim`` unit values on the
+network's frozen features, with every other place of the same world more than
+``--negative-m`` away as a negative:
+
+1. the checkpoint describes every submap of the training worlds once (the pooled
+   descriptor and the raw spectra, with its heading copies);
+2. each step takes ``--batch-size`` submaps of ``--worlds-per-step`` training worlds and
+   ``--others`` of the rest; pairs of one world within ``--positive-m`` are positives, of
+   other worlds or more than ``--negative-m`` apart negatives; the loss is a supervised
+   contrastive one (temperature ``--temperature``) on the whole descriptor, the pooled part
+   fixed, the map starting from the spectra's leading principal axes;
+3. every ``--validate-every`` steps the descriptor is scored on the validation worlds (the
+   training's ``score``); the best map is kept.
+
+Only training and validation worlds are read; held-out worlds stay held out. The result is
+the same network with ``model.ring_spectrum`` w and ``model.ring_spectrum_dim`` set and the
+map in its buffers: a new checkpoint (new descriptor identity), its D the pooled
+descriptor's plus ``--dim``.
+
+    python -m forestlpr_ros.training.spectrum_head \\
+        --checkpoint forestlpr_ros/weights/forestlpr_cpu.pt \\
+        --dataset results/sim_data/train/venman_s101 ... --val-dataset results/sim_data/val211 \\
+        --cache-dir results/sim_data/.bev_cache --out results/train/head/spectrum.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from forestlpr_ros.errors import BadDataset, ForestLPRError
+
+
+@dataclasses.dataclass(frozen=True)
+class HeadSettings:
+    """What :func:`fit_head` trains with (the command's flags)."""
+
+    dim: int = 256
+    weight: float = 0.7
+    steps: int = 1500
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    temperature: float = 0.05
+    positive_m: float = 3.0
+    negative_m: float = 8.0
+    batch_size: int = 192
+    worlds_per_step: int = 1
+    others: int = 64
+    validate_every: int = 100
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        checks = {
+            'dim': self.dim >= 1,
+            'weight': 0.0 < self.weight < 1.0,
+            'steps': self.steps >= 0,
+            'lr': self.lr > 0,
+            'weight_decay': self.weight_decay >= 0,
+            'temperature': self.temperature > 0,
+            'positive_m': self.positive_m > 0,
+            'negative_m': self.negative_m >= self.positive_m,
+            'batch_size': self.batch_size >= 2,
+            'worlds_per_step': self.worlds_per_step >= 1,
+            'others': self.others >= 0,
+            'validate_every': self.validate_every >= 1,
+        }
+        bad = [name for name, ok in checks.items() if not ok]
+        if bad:
+            values = {name: getattr(self, name) for name in bad}
+            raise BadDataset(f'bad spectrum-head settings: {values!r}')
+
+
+@dataclasses.dataclass
+class Features:
+    """Frozen features of cached sequences: the pooled descriptor (N, D) and the raw ring
+    spectra (N, K), unit rows, with each submap's world, x-y position and sequence."""
+
+    pooled: np.ndarray
+    spectra: np.ndarray
+    worlds: np.ndarray
+    positions: np.ndarray
+    lengths: list[int]
+
+
+def describing_config(model_config: Any) -> Any:
+    """The model configuration that describes a submap as [pooled, raw spectra] (weight 1/2,
+    so that both parts come back unscaled by sqrt(2))."""
+    return dataclasses.replace(model_config, ring_spectrum=0.5, ring_spectrum_dim=0)
+
+
+def extract_features(model: Any, sequences: list[Any], channels: slice) -> Features:
+    """:class:`Features` of ``sequences`` by ``model`` (built with :func:`describing_config`)."""
+    from forestlpr_ros.training.trainer import _describe_array
+
+    pooled_dim = model.config.output_dim
+    pooled, spectra, worlds, positions = [], [], [], []
+    names = {env: k for k, env in enumerate(sorted({s.env for s in sequences}))}
+    for sequence in sequences:
+        described = _describe_array(model, sequence.slices, channels) * math.sqrt(2.0)
+        pooled.append(described[:, :pooled_dim])
+        spectra.append(described[:, pooled_dim:])
+        worlds.append(np.full(len(sequence), names[sequence.env]))
+        positions.append(sequence.poses[:, :2, 3])
+    return Features(
+        np.concatenate(pooled).astype(np.float32),
+        np.concatenate(spectra).astype(np.float32),
+        np.concatenate(worlds),
+        np.concatenate(positions),
+        [len(s) for s in sequences],
+    )
+
+
+def pair_labels(worlds: np.ndarray, positions: np.ndarray, positive_m: float, negative_m: float):
+    """(M, M) int labels of a batch: 1 same world within ``positive_m`` (not the diagonal),
+    -1 another world or more than ``negative_m`` apart, 0 neither."""
+    same = worlds[:, None] == worlds[None, :]
+    gaps = np.linalg.norm(positions[:, None] - positions[None, :], axis=-1)
+    labels = np.zeros(same.shape, np.int64)
+    labels[~same | (gaps > negative_m)] = -1
+    labels[same & (gaps <= positive_m)] = 1
+    np.fill_diagonal(labels, 0)
+    return labels
+
+
+def supervised_contrastive_loss(descriptors: Any, labels: Any, temperature: float) -> Any:
+    """Each anchor's positives against all its positives and negatives (Khosla et al.,
+    NeurIPS 2020): ``-mean_p log(exp(s_p / t) / sum_{p' or n} exp(s / t))``."""
+    import torch
+
+    logits = descriptors @ descriptors.T / temperature
+    taking = labels != 0
+    log_share = logits - torch.logsumexp(logits.masked_fill(~taking, -1e9), dim=1, keepdim=True)
+    positive = labels > 0
+    anchors = positive.any(dim=1) & (labels < 0).any(dim=1)
+    if not anchors.any():
+        return logits.sum() * 0.0
+    per_anchor = (log_share * positive).sum(dim=1)[anchors] / positive.sum(dim=1)[anchors]
+    return -per_anchor.mean()
+
+
+def combined(pooled: Any, spectra: Any, projection: Any, bias: Any, weight: float) -> Any:
+    """The descriptor the network's forward gives with the head (see
+    ForestLPR.project_spectrum): pooled times sqrt(1 - w) beside the projected spectra."""
+    import torch
+    import torch.nn.functional as F
+
+    projected = F.normalize(spectra @ projection.T + bias, dim=-1)
+    return torch.cat([pooled * math.sqrt(1.0 - weight), projected * math.sqrt(weight)], dim=-1)
+
+
+def fit_head(
+    train: Features,
+    settings: HeadSettings,
+    score: Callable[[Any, Any], dict[str, Any]],
+    log: Callable[[str], None] = lambda _: None,
+) -> dict[str, Any]:
+    """Train the map on ``train``; ``score(projection, bias)`` is the validation (its
+    ``score`` picks the best map). Returns the best ``projection`` (dim, K), ``bias``
+    (dim,), its ``step`` and ``validation``, and the ``curve``."""
+    import torch
+
+    worlds = np.unique(train.worlds)
+    if len(worlds) < 2:
+        raise BadDataset('the spectrum head needs at least two training worlds')
+    if settings.worlds_per_step >= len(worlds):
+        raise BadDataset(
+            f'worlds_per_step {settings.worlds_per_step!r} leaves no other world of '
+            f'{len(worlds)!r}'
+        )
+    torch.manual_seed(settings.seed)
+    rng = np.random.default_rng(settings.seed)
+    spectra = torch.from_numpy(train.spectra)
+    pooled = torch.from_numpy(train.pooled)
+    mean = spectra.double().mean(dim=0)
+    _, _, axes = torch.linalg.svd(spectra.double() - mean, full_matrices=False)
+    if settings.dim > axes.shape[0]:
+        raise BadDataset(
+            f'dim {settings.dim!r} exceeds the {axes.shape[0]!r} principal axes of the spectra'
+        )
+    projection = torch.nn.Parameter(axes[: settings.dim].float().clone())
+    bias = torch.nn.Parameter(-(mean.float() @ projection.detach().T))
+    optimiser = torch.optim.AdamW(
+        [projection, bias], lr=settings.lr, weight_decay=settings.weight_decay
+    )
+    members = {w: np.flatnonzero(train.worlds == w) for w in worlds}
+
+    def validate(step: int) -> dict[str, Any]:
+        with torch.no_grad():
+            result = score(projection.detach(), bias.detach())
+        entry = {'step': step, 'minutes': round((time.perf_counter() - started) / 60.0, 3)}
+        entry.update({k: result.get(k) for k in ('score', 'intra_r1', 'intra_f1', 'inter_r1')})
+        curve.append(entry)
+        log(
+            f'step {step}: score {entry["score"]:.4f} (intra R@1 {entry["intra_r1"]:.3f}, '
+            f'F1 {entry["intra_f1"]:.3f}, inter R@1 {entry["inter_r1"]:.3f})'
+        )
+        return entry
+
+    started = time.perf_counter()
+    curve: list[dict[str, Any]] = []
+    best = validate(0)
+    best_state = (projection.detach().clone(), bias.detach().clone())
+    for step in range(1, settings.steps + 1):
+        chosen = rng.choice(worlds, settings.worlds_per_step, replace=False)
+        own = [
+            rng.choice(members[w], min(settings.batch_size, len(members[w])), replace=False)
+            for w in chosen
+        ]
+        rest = np.flatnonzero(~np.isin(train.worlds, chosen))
+        other = rng.choice(rest, min(settings.others, len(rest)), replace=False)
+        picked = np.concatenate([*own, other])
+        labels = torch.from_numpy(
+            pair_labels(
+                train.worlds[picked],
+                train.positions[picked],
+                settings.positive_m,
+                settings.negative_m,
+            )
+        )
+        descriptors = combined(pooled[picked], spectra[picked], projection, bias, settings.weight)
+        loss = supervised_contrastive_loss(descriptors, labels, settings.temperature)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        if step % settings.validate_every == 0 or step == settings.steps:
+            entry = validate(step)
+            entry['loss'] = float(loss.detach())
+            if entry['score'] is not None and entry['score'] > best['score']:
+                best = entry
+                best_state = (projection.detach().clone(), bias.detach().clone())
+    return {
+        'projection': best_state[0],
+        'bias': best_state[1],
+        'step': best['step'],
+        'validation': best,
+        'curve': curve,
+    }
+
+
+def spectrum_head_checkpoint(
+    checkpoint: str | Path,
+    datasets: list[str],
+    val_datasets: list[str],
+    cache_dir: str,
+    out: str | Path,
+    settings: HeadSettings,
+    *,
+    time_window_s: float = 30.0,
+    threshold_m: float = 3.0,
+    progress: bool = False,
+    log: Callable[[str], None] = lambda _: None,
+) -> dict[str, Any]:
+    """Fit the head of ``checkpoint`` on ``datasets``, validated on ``val_datasets``; save
+    the result to ``out`` (atomically); returns what was fitted (also in its metadata)."""
+    import torch
+
+    from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
+    from forestlpr_ros.training.data import load_cached_dataset
+    from forestlpr_ros.training.heldout import cache_config, checkpoint_channels
+    from forestlpr_ros.training.trainer import descriptor_metrics, rebuilt
+
+    loaded = load_checkpoint(checkpoint)
+    config = loaded.config
+    if config.model.pooling != 'rings':
+        raise BadDataset("the spectrum head needs a model with pooling 'rings'")
+    base = cache_config(config)
+    channels = checkpoint_channels(config, base)
+    model = rebuilt(loaded.model, describing_config(config.model), config.bev.num_slices)
+
+    def features_of(paths: list[str]) -> tuple[list[Any], Features]:
+        sequences = load_cached_dataset(paths, base, cache_dir, voxel_size=2.0, progress=progress)
+        if not sequences:
+            raise BadDataset(f'no sequences under {paths!r}')
+        return sequences, extract_features(model, sequences, channels)
+
+    _, train = features_of(datasets)
+    log(f'{len(train.pooled)} training submaps described')
+    val_sequences, val = features_of(val_datasets)
+    val_pooled, val_spectra = torch.from_numpy(val.pooled), torch.from_numpy(val.spectra)
+
+    def score(projection: Any, bias: Any) -> dict[str, Any]:
+        described = combined(val_pooled, val_spectra, projection, bias, settings.weight).numpy()
+        parts = np.split(described, np.cumsum(val.lengths)[:-1])
+        return descriptor_metrics(
+            val_sequences, parts, time_window_s=time_window_s, threshold_m=threshold_m
+        )
+
+    fit = fit_head(train, settings, score, log)
+    head_config = dataclasses.replace(
+        config.model, ring_spectrum=settings.weight, ring_spectrum_dim=settings.dim
+    )
+    result = rebuilt(loaded.model, head_config, config.bev.num_slices)
+    with torch.no_grad():
+        result.spectrum_projection.copy_(fit['projection'])
+        result.spectrum_bias.copy_(fit['bias'])
+    fitted = {
+        'source': str(checkpoint),
+        'source_digest': loaded.weights_digest,
+        'submaps': int(len(train.pooled)),
+        'worlds': int(len(np.unique(train.worlds))),
+        'validation_submaps': int(len(val.pooled)),
+        'settings': dataclasses.asdict(settings),
+        'step': fit['step'],
+        'validation': fit['validation'],
+        'curve': fit['curve'],
+    }
+    metadata = dict(loaded.metadata)
+    metadata['spectrum_head'] = fitted
+    save_checkpoint(out, result, dataclasses.replace(config, model=head_config), metadata)
+    return fitted
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    parser.add_argument('--checkpoint', required=True, metavar='FILE')
+    parser.add_argument('--dataset', action='append', required=True, metavar='DIR')
+    parser.add_argument('--val-dataset', action='append', required=True, metavar='DIR')
+    parser.add_argument('--cache-dir', required=True, metavar='DIR')
+    parser.add_argument('--out', required=True, metavar='FILE')
+    defaults = HeadSettings()
+    for field in dataclasses.fields(HeadSettings):
+        parser.add_argument(
+            '--' + field.name.replace('_', '-'),
+            type=type(getattr(defaults, field.name)),
+            default=getattr(defaults, field.name),
+        )
+    parser.add_argument('--time-window-s', type=float, default=30.0)
+    parser.add_argument('--threads', type=int, default=0)
+    parser.add_argument('--json', action='store_true', help='print the fit (with its curve)')
+    args = parser.parse_args(argv)
+    if args.threads > 0:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    try:
+        settings = HeadSettings(
+            **{f.name: getattr(args, f.name) for f in dataclasses.fields(HeadSettings)}
+        )
+        fitted = spectrum_head_checkpoint(
+            args.checkpoint,
+            args.dataset,
+            args.val_dataset,
+            args.cache_dir,
+            args.out,
+            settings,
+            time_window_s=args.time_window_s,
+            progress=sys.stderr.isatty(),
+            log=lambda line: print(line, file=sys.stderr, flush=True),
+        )
+    except ForestLPRError as err:
+        print(f'error: {err}', file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(fitted, indent=1))
+    else:
+        best = fitted['validation']
+        print(f'best step {fitted["step"]}: validation score {best["score"]:.4f} -> {args.out}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,132 @@
+"""The ring-spectrum head's fit (forestlpr_ros.training.spectrum_head) on synthetic features."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from forestlpr_ros.errors import BadDataset
+from forestlpr_ros.training.spectrum_head import (
+    Features,
+    HeadSettings,
+    combined,
+    fit_head,
+    pair_labels,
+    supervised_contrastive_loss,
+)
+
+
+def test_pair_labels_are_positives_near_in_one_world_and_negatives_far_or_elsewhere():
+    worlds = np.array([0, 0, 0, 1])
+    positions = np.array([[0.0, 0.0], [2.0, 0.0], [11.0, 0.0], [0.0, 0.0]])
+    labels = pair_labels(worlds, positions, positive_m=3.0, negative_m=8.0)
+    assert labels.tolist() == [
+        [0, 1, -1, -1],
+        [1, 0, -1, -1],
+        [-1, -1, 0, -1],
+        [-1, -1, -1, 0],
+    ]
+    # 3-8 m apart in one world: neither
+    labels = pair_labels(worlds[:2], np.array([[0.0, 0.0], [5.0, 0.0]]), 3.0, 8.0)
+    assert labels.tolist() == [[0, 0], [0, 0]]
+
+
+def test_contrastive_loss_falls_as_positives_come_closer():
+    labels = torch.tensor([[0, 1, -1], [1, 0, -1], [-1, -1, 0]])
+    apart = torch.nn.functional.normalize(
+        torch.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 0.1]]), dim=1
+    )
+    together = torch.nn.functional.normalize(
+        torch.tensor([[1.0, 0.0], [0.9, 0.1], [-1.0, 0.1]]), dim=1
+    )
+    assert supervised_contrastive_loss(together, labels, 0.1) < supervised_contrastive_loss(
+        apart, labels, 0.1
+    )
+    none = torch.zeros(3, 3, dtype=torch.long)
+    assert float(supervised_contrastive_loss(together, none, 0.1)) == 0.0
+
+
+def synthetic_worlds(seed: int, worlds: int = 4, per_world: int = 120) -> Features:
+    """Pooled descriptors that name only the world; spectra whose few informative values say
+    where in it (a smooth function of position), beside stronger noise."""
+    rng = np.random.default_rng(seed)
+    pooled, spectra, world_ids, positions = [], [], [], []
+    for w in range(worlds):
+        place = rng.uniform(0.0, 25.0, (per_world, 2))
+        world_vector = rng.normal(size=8)
+        pooled.append(world_vector + 0.05 * rng.normal(size=(per_world, 8)))
+        informative = np.concatenate(
+            [np.cos(place / 4.0), np.sin(place / 4.0), np.cos(place / 7.0)], axis=1
+        )
+        # the strongest variation is noise: the principal axes the fit starts from miss where
+        noise = np.concatenate(
+            [2.0 * rng.normal(size=(per_world, 6)), 0.3 * rng.normal(size=(per_world, 34))], 1
+        )
+        spectra.append(np.concatenate([informative, noise], axis=1))
+        world_ids.append(np.full(per_world, w))
+        positions.append(place)
+
+    def unit(rows):
+        x = np.concatenate(rows).astype(np.float32)
+        return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+    return Features(
+        unit(pooled),
+        unit(spectra),
+        np.concatenate(world_ids),
+        np.concatenate(positions),
+        [per_world] * worlds,
+    )
+
+
+def nearest_place_hits(features: Features, projection, bias, weight: float) -> float:
+    """Share of submaps whose nearest other submap (by the combined descriptor) is in the
+    same world within 3 m."""
+    described = combined(
+        torch.from_numpy(features.pooled),
+        torch.from_numpy(features.spectra),
+        projection,
+        bias,
+        weight,
+    ).numpy()
+    similarity = described @ described.T
+    np.fill_diagonal(similarity, -np.inf)
+    nearest = similarity.argmax(axis=1)
+    gaps = np.linalg.norm(features.positions - features.positions[nearest], axis=1)
+    return float(np.mean((features.worlds == features.worlds[nearest]) & (gaps <= 3.0)))
+
+
+def test_the_fit_learns_where_in_a_world_from_the_spectra_and_keeps_its_best_step():
+    train, val = synthetic_worlds(0), synthetic_worlds(1)
+    settings = HeadSettings(
+        dim=4, weight=0.7, steps=150, lr=3e-2, batch_size=96, others=32, validate_every=50
+    )
+
+    def score(projection, bias):
+        return {
+            'score': nearest_place_hits(val, projection, bias, settings.weight),
+            'intra_r1': 0.0,
+            'intra_f1': 0.0,
+            'inter_r1': 0.0,
+        }
+
+    fit = fit_head(train, settings, score)
+    assert fit['projection'].shape == (4, 46) and fit['bias'].shape == (4,)
+    assert [entry['step'] for entry in fit['curve']] == [0, 50, 100, 150]
+    start = fit['curve'][0]['score']
+    assert fit['validation']['score'] == max(entry['score'] for entry in fit['curve'])
+    assert fit['validation']['score'] > start + 0.15
+    assert score(fit['projection'], fit['bias'])['score'] == fit['validation']['score']
+
+
+def test_bad_settings_and_data_get_clear_errors():
+    with pytest.raises(BadDataset, match='weight'):
+        HeadSettings(weight=1.0)
+    with pytest.raises(BadDataset, match='negative_m'):
+        HeadSettings(positive_m=5.0, negative_m=4.0)
+    one_world = synthetic_worlds(0, worlds=1)
+    with pytest.raises(BadDataset, match='two training worlds'):
+        fit_head(one_world, HeadSettings(dim=4, steps=1), lambda *_: {'score': 0.0})
+    with pytest.raises(BadDataset, match='principal axes'):
+        fit_head(synthetic_worlds(0), HeadSettings(dim=100, steps=1), lambda *_: {'score': 0.0})
