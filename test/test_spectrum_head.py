@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from forestlpr_ros.errors import BadDataset
+from forestlpr_ros.errors import BadConfig, BadDataset
 from forestlpr_ros.training.spectrum_head import (
     Features,
     HeadSettings,
@@ -121,12 +121,89 @@ def test_the_fit_learns_where_in_a_world_from_the_spectra_and_keeps_its_best_ste
 
 
 def test_bad_settings_and_data_get_clear_errors():
-    with pytest.raises(BadDataset, match='weight'):
+    with pytest.raises(BadConfig, match='spectrum_head.weight'):
         HeadSettings(weight=1.0)
-    with pytest.raises(BadDataset, match='negative_m'):
+    with pytest.raises(BadConfig, match='negative_m'):
         HeadSettings(positive_m=5.0, negative_m=4.0)
     one_world = synthetic_worlds(0, worlds=1)
     with pytest.raises(BadDataset, match='two training worlds'):
         fit_head(one_world, HeadSettings(dim=4, steps=1), lambda *_: {'score': 0.0})
     with pytest.raises(BadDataset, match='principal axes'):
         fit_head(synthetic_worlds(0), HeadSettings(dim=100, steps=1), lambda *_: {'score': 0.0})
+
+
+@pytest.mark.slow
+def test_the_command_fits_a_head_into_a_checkpoint_that_whitening_keeps(tmp_path, capsys):
+    """``python -m forestlpr_ros.training.spectrum_head`` on two small simulated worlds: the
+    result has ``model.ring_spectrum_dim`` axes in its buffers (the fit's best, not the
+    initial ones; a turned copy of every training BEV beside it), describes with D = output_dim + dim, records the fit in its metadata and
+    keeps the head through a whitening; a GeM checkpoint gets a clear error."""
+    import dataclasses
+    import json
+
+    from synthetic_forest import loop_trajectory, make_forest
+    from synthetic_forest import synthetic_sequence as synthetic_clouds
+    from test_training import TINY_MODEL
+
+    from forestlpr_ros.config import ForestLPRConfig, with_overrides
+    from forestlpr_ros.io.pcd import write_pcd
+    from forestlpr_ros.io.poses import write_poses_csv
+    from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
+    from forestlpr_ros.model.network import build_model
+    from forestlpr_ros.training.spectrum_head import main
+    from forestlpr_ros.training.whitening import whitened_checkpoint
+
+    roots = []
+    for seed in (2, 3):
+        root = tmp_path / f'world{seed}'
+        stamps_ns, poses = loop_trajectory(12, laps=2, seed=seed)
+        clouds = synthetic_clouds(make_forest(seed=seed), stamps_ns, poses, seed=seed,
+                                  num_points=20_000)  # fmt: skip
+        folder = root / 'grove' / 'S-01'
+        (folder / 'Clouds').mkdir(parents=True)
+        for stamp, cloud in zip(stamps_ns, clouds):
+            write_pcd(folder / 'Clouds' / f'{stamp}.pcd', cloud)
+        write_poses_csv(folder / 'poses.csv', stamps_ns, poses)
+        roots.append(str(root))
+    model_config = dataclasses.replace(
+        TINY_MODEL, stem='polar', pooling='rings', ring_spectrum_harmonics=2
+    )
+    config = with_overrides(
+        ForestLPRConfig(model=model_config), {'preprocess.csf.cloth_resolution': 1.0}
+    )
+    source = tmp_path / 'source.pt'
+    model = build_model(config.model, 5, seed=3)
+    save_checkpoint(source, model, config)
+    out, cache = tmp_path / 'headed.pt', str(tmp_path / 'cache')
+    common = ['--cache-dir', cache, '--dim', '4', '--steps', '4', '--validate-every', '2',
+              '--batch-size', '16', '--others', '8', '--time-window-s', '5']  # fmt: skip
+    code = main(['--checkpoint', str(source), '--dataset', roots[0], '--dataset', roots[1],
+                 '--val-dataset', roots[0], '--out', str(out), '--json', '--turned-copies', '1',
+                 *common])  # fmt: skip
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    fitted = json.loads(captured.out)
+    assert [entry['step'] for entry in fitted['curve']] == [0, 2, 4]
+    assert fitted['worlds'] == 2 and fitted['settings']['dim'] == 4
+    assert fitted['descriptors'] == 2 * fitted['submaps'] == 2 * 2 * 12
+    headed = load_checkpoint(out)
+    assert headed.config.model.ring_spectrum_dim == 4
+    assert headed.config.model.ring_spectrum == 0.7
+    assert headed.metadata['spectrum_head']['step'] == fitted['step']
+    projection = headed.model.spectrum_projection
+    assert not torch.equal(projection, torch.eye(*projection.shape))
+    with torch.no_grad():
+        described = headed.model(torch.rand(2, 5, 40, 40))
+    assert described.shape == (2, config.model.output_dim + 4)
+    whitened = tmp_path / 'whitened.pt'
+    whitened_checkpoint(out, [roots[0], roots[1]], cache, whitened, time_window_s=5.0)
+    kept = load_checkpoint(whitened)
+    assert kept.config.model.whitening and kept.config.model.ring_spectrum_dim == 4
+    assert torch.equal(kept.model.spectrum_projection, projection)
+    gem = tmp_path / 'gem.pt'
+    save_checkpoint(gem, build_model(TINY_MODEL, 5, seed=0), ForestLPRConfig(model=TINY_MODEL))
+    refused = tmp_path / 'no.pt'
+    code = main(['--checkpoint', str(gem), '--dataset', roots[0], '--dataset', roots[1],
+                 '--val-dataset', roots[0], '--out', str(refused), *common])  # fmt: skip
+    assert code == 2 and "pooling 'rings'" in capsys.readouterr().err
+    assert not refused.exists()

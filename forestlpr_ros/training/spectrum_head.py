@@ -39,50 +39,44 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
 from forestlpr_ros.errors import BadDataset, ForestLPRError
+from forestlpr_ros.schema import check_section, require, setting
 
 
 @dataclasses.dataclass(frozen=True)
 class HeadSettings:
-    """What :func:`fit_head` trains with (the command's flags)."""
+    """What :func:`fit_head` trains with (the command's flags, same names)."""
 
-    dim: int = 256
-    weight: float = 0.7
-    steps: int = 1500
-    lr: float = 3e-4
-    weight_decay: float = 1e-4
-    temperature: float = 0.05
-    positive_m: float = 3.0
-    negative_m: float = 8.0
-    batch_size: int = 192
-    worlds_per_step: int = 1
-    others: int = 64
-    validate_every: int = 100
-    seed: int = 0
+    WHERE: ClassVar[str] = 'spectrum_head'
+
+    dim: int = setting(256, '[1, 16384]', 'learned axes the spectra are projected on')
+    weight: float = setting(0.7, '(0, 1)', "the spectra's weight w in the descriptor")
+    steps: int = setting(1500, '[0, 1000000]', 'optimiser steps')
+    lr: float = setting(3e-4, '(0, 1]', 'AdamW learning rate')
+    weight_decay: float = setting(1e-4, '[0, 1]', 'AdamW weight decay')
+    temperature: float = setting(0.05, '(0, 10]', "the contrastive loss's temperature")
+    positive_m: float = setting(3.0, '(0, 100]', 'pairs of one world this near: positives (m)')
+    negative_m: float = setting(8.0, '(0, 1000]', 'pairs of one world this far: negatives (m)')
+    batch_size: int = setting(192, '[2, 100000]', 'submaps of each chosen world per step')
+    worlds_per_step: int = setting(1, '[1, 1000]', 'worlds whose submaps fill a step')
+    others: int = setting(64, '[0, 100000]', 'submaps of the other worlds per step')
+    validate_every: int = setting(100, '[1, 1000000]', 'steps between validations')
+    turned_copies: int = setting(
+        0, '[0, 64]', 'copies of every training BEV turned by a random yaw (positives of it)'
+    )
+    seed: int = setting(0, '[0, 4294967295]', 'random seed (batches, turns)')
 
     def __post_init__(self) -> None:
-        checks = {
-            'dim': self.dim >= 1,
-            'weight': 0.0 < self.weight < 1.0,
-            'steps': self.steps >= 0,
-            'lr': self.lr > 0,
-            'weight_decay': self.weight_decay >= 0,
-            'temperature': self.temperature > 0,
-            'positive_m': self.positive_m > 0,
-            'negative_m': self.negative_m >= self.positive_m,
-            'batch_size': self.batch_size >= 2,
-            'worlds_per_step': self.worlds_per_step >= 1,
-            'others': self.others >= 0,
-            'validate_every': self.validate_every >= 1,
-        }
-        bad = [name for name, ok in checks.items() if not ok]
-        if bad:
-            values = {name: getattr(self, name) for name in bad}
-            raise BadDataset(f'bad spectrum-head settings: {values!r}')
+        check_section(self)
+        require(
+            self.negative_m >= self.positive_m,
+            f'spectrum_head.negative_m ({self.negative_m!r}) must be at least positive_m '
+            f'({self.positive_m!r})',
+        )
 
 
 @dataclasses.dataclass
@@ -103,15 +97,23 @@ def describing_config(model_config: Any) -> Any:
     return dataclasses.replace(model_config, ring_spectrum=0.5, ring_spectrum_dim=0)
 
 
-def extract_features(model: Any, sequences: list[Any], channels: slice) -> Features:
-    """:class:`Features` of ``sequences`` by ``model`` (built with :func:`describing_config`)."""
+def extract_features(
+    model: Any, sequences: list[Any], channels: slice, turns: list[np.ndarray] | None = None
+) -> Features:
+    """:class:`Features` of ``sequences`` by ``model`` (built with :func:`describing_config`);
+    with ``turns`` (per sequence, (N,) radians) of their BEVs turned by those yaws."""
     from forestlpr_ros.training.trainer import _describe_array
+    from forestlpr_ros.training.whitening import describe_turned
 
     pooled_dim = model.config.output_dim
     pooled, spectra, worlds, positions = [], [], [], []
     names = {env: k for k, env in enumerate(sorted({s.env for s in sequences}))}
-    for sequence in sequences:
-        described = _describe_array(model, sequence.slices, channels) * math.sqrt(2.0)
+    for k, sequence in enumerate(sequences):
+        if turns is None:
+            described = _describe_array(model, sequence.slices, channels)
+        else:
+            described = describe_turned(model, sequence.slices, channels, turns[k])
+        described = described * math.sqrt(2.0)
         pooled.append(described[:, :pooled_dim])
         spectra.append(described[:, pooled_dim:])
         worlds.append(np.full(len(sequence), names[sequence.env]))
@@ -122,6 +124,17 @@ def extract_features(model: Any, sequences: list[Any], channels: slice) -> Featu
         np.concatenate(worlds),
         np.concatenate(positions),
         [len(s) for s in sequences],
+    )
+
+
+def concatenated(parts: list[Features]) -> Features:
+    """One :class:`Features` of several (a training set and its turned copies)."""
+    return Features(
+        np.concatenate([p.pooled for p in parts]),
+        np.concatenate([p.spectra for p in parts]),
+        np.concatenate([p.worlds for p in parts]),
+        np.concatenate([p.positions for p in parts]),
+        [n for p in parts for n in p.lengths],
     )
 
 
@@ -205,10 +218,17 @@ def fit_head(
         entry = {'step': step, 'minutes': round((time.perf_counter() - started) / 60.0, 3)}
         entry.update({k: result.get(k) for k in ('score', 'intra_r1', 'intra_f1', 'inter_r1')})
         curve.append(entry)
-        log(
-            f'step {step}: score {entry["score"]:.4f} (intra R@1 {entry["intra_r1"]:.3f}, '
-            f'F1 {entry["intra_f1"]:.3f}, inter R@1 {entry["inter_r1"]:.3f})'
+        figures = ', '.join(
+            f'{name} {entry[key]:.3f}'
+            for name, key in (
+                ('intra R@1', 'intra_r1'),
+                ('F1', 'intra_f1'),
+                ('inter R@1', 'inter_r1'),
+            )
+            if entry[key] is not None
         )
+        shown = 'none' if entry['score'] is None else f'{entry["score"]:.4f}'
+        log(f'step {step}: score {shown} ({figures})')
         return entry
 
     started = time.perf_counter()
@@ -240,7 +260,9 @@ def fit_head(
         if step % settings.validate_every == 0 or step == settings.steps:
             entry = validate(step)
             entry['loss'] = float(loss.detach())
-            if entry['score'] is not None and entry['score'] > best['score']:
+            if entry['score'] is not None and (
+                best['score'] is None or entry['score'] > best['score']
+            ):
                 best = entry
                 best_state = (projection.detach().clone(), bias.detach().clone())
     return {
@@ -288,8 +310,14 @@ def spectrum_head_checkpoint(
             raise BadDataset(f'no sequences under {paths!r}')
         return sequences, extract_features(model, sequences, channels)
 
-    _, train = features_of(datasets)
-    log(f'{len(train.pooled)} training submaps described')
+    train_sequences, train = features_of(datasets)
+    rng = np.random.default_rng(settings.seed)
+    copies = []
+    for _ in range(settings.turned_copies):
+        turns = [rng.uniform(-np.pi, np.pi, len(s)) for s in train_sequences]
+        copies.append(extract_features(model, train_sequences, channels, turns))
+    train = concatenated([train, *copies])
+    log(f'{len(train.pooled)} training descriptors ({settings.turned_copies} turned copies)')
     val_sequences, val = features_of(val_datasets)
     val_pooled, val_spectra = torch.from_numpy(val.pooled), torch.from_numpy(val.spectra)
 
@@ -311,7 +339,8 @@ def spectrum_head_checkpoint(
     fitted = {
         'source': str(checkpoint),
         'source_digest': loaded.weights_digest,
-        'submaps': int(len(train.pooled)),
+        'submaps': int(sum(len(s) for s in train_sequences)),
+        'descriptors': int(len(train.pooled)),
         'worlds': int(len(np.unique(train.worlds))),
         'validation_submaps': int(len(val.pooled)),
         'settings': dataclasses.asdict(settings),
@@ -332,12 +361,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--val-dataset', action='append', required=True, metavar='DIR')
     parser.add_argument('--cache-dir', required=True, metavar='DIR')
     parser.add_argument('--out', required=True, metavar='FILE')
-    defaults = HeadSettings()
     for field in dataclasses.fields(HeadSettings):
         parser.add_argument(
             '--' + field.name.replace('_', '-'),
-            type=type(getattr(defaults, field.name)),
-            default=getattr(defaults, field.name),
+            type=type(field.default),
+            default=field.default,
+            help=field.metadata['doc'],
         )
     parser.add_argument('--time-window-s', type=float, default=30.0)
     parser.add_argument('--threads', type=int, default=0)

@@ -128,6 +128,7 @@ def fit_configs(model_config, phases: int):
         heading_shifts=(),
         heading_centre=True,
         ring_spectrum=0.0,
+        ring_spectrum_dim=0,
     )
     return describing, dataclasses.replace(model_config, whitening=True, yaw_phases=phases)
 
@@ -208,7 +209,8 @@ def whitened_checkpoint(
             )
             differences.append(plain - moved)
     mean, matrix = fit_whitening(np.concatenate(described), np.concatenate(differences), shrinkage)
-    result = rebuilt(model, whitened_config, config.bev.num_slices)
+    # from the source: its ring-spectrum head (the describing model has none) stays
+    result = rebuilt(loaded.model, whitened_config, config.bev.num_slices)
     with torch.no_grad():
         result.whitening_mean.copy_(torch.from_numpy(mean).float())
         result.whitening_matrix.copy_(torch.from_numpy(matrix).float())
