@@ -62,9 +62,9 @@ model:
   heading_centre: true
   heading_shifts:
   - 2.0
-  ring_spectrum: 0.0
+  ring_spectrum: 0.7
   ring_spectrum_harmonics: 6
-  ring_spectrum_dim: 0
+  ring_spectrum_dim: 256
 database:
   index: flat
   hnsw_m: 32

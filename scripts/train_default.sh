@@ -14,7 +14,8 @@
 #   scripts/train_default.sh whiten     # fit the campaign checkpoint's descriptor whitening
 #   scripts/train_default.sh distill    # teach one pass the yaw-averaged descriptor, whiten it
 #   scripts/train_default.sh compress   # session 10: 4 of the 12 blocks, 3 passes
-#   scripts/train_default.sh finetune   # the shipped weights: session 10's trained further as run
+#   scripts/train_default.sh finetune   # session 12: session 10's weights trained further as run
+#   scripts/train_default.sh spectrum_head  # the shipped weights: session 12's + a spectrum head
 #
 # Sized for a 2-core CPU. Measured 2026-12-15 (the ablation run, same recipe, beside an
 # evaluation): simulating the train, validation and evaluation worlds 7 min (two processes),
@@ -318,6 +319,31 @@ finetune() {
     --occlusion-probability 0.3 --density-dropout 0.05 --resume
 }
 
+# The shipped weights since session 15: the session-12 weights (SPECTRUM_FROM, read from git
+# when unset) with a learned head on their ring spectra (forestlpr_ros.training.spectrum_head:
+# 256 axes, w 0.7, supervised contrastive with same-world negatives > 8 m, lr 1e-4, 3000
+# steps on frozen features of the 16 worlds of seeds 101-104, the best validation step on
+# the seed-211 worlds kept): $SPECTRUM_OUT/shipped.pt. Measured 2026-12-17 on the 2-core AMD
+# EPYC: 3 min 20 s in all (the description of 6000 cached submaps included).
+SPECTRUM_FROM=${SPECTRUM_FROM:-}
+SPECTRUM_FROM_COMMIT=${SPECTRUM_FROM_COMMIT:-5577e03}
+SPECTRUM_SEEDS=${SPECTRUM_SEEDS:-"101 102 103 104"}
+SPECTRUM_OUT=${SPECTRUM_OUT:-$RUNS/spectrum_head}
+
+spectrum_head() {
+  mkdir -p "$SPECTRUM_OUT"
+  local start
+  start=$(earlier_weights "$SPECTRUM_FROM" "$SPECTRUM_FROM_COMMIT" "$SPECTRUM_OUT/start.pt")
+  seed_worlds "$SPECTRUM_SEEDS" simulate
+  for preset in $FINETUNE_VAL_PRESETS; do
+    simulate "$preset" 211 2 200 "$DATA/val211"
+  done
+  $NICE $PY -m forestlpr_ros.training.spectrum_head --checkpoint "$start" "${WORLDS[@]}" \
+    --val-dataset "$DATA/val211" --cache-dir "$CACHE" --out "$SPECTRUM_OUT/shipped.pt" \
+    --dim 256 --weight 0.7 --steps 3000 --lr 1e-4 --time-window-s "$TIME_WINDOW_S" \
+    --threads "${CAMPAIGN_THREADS:-2}" --json > "$SPECTRUM_OUT/fit.json"
+}
+
 train() {
   # shellcheck disable=SC2046
   $FL train $(train_args) --cache-dir "$CACHE" --out "$RUNS/cpu" --preset cpu \
@@ -381,6 +407,7 @@ case "$STEP" in
   distill) distill ;;
   compress) compress ;;
   finetune) finetune ;;
+  spectrum_head) spectrum_head ;;
   all) data; train; evaluate; ablation ;;
-  *) echo "usage: $0 [all|data|train|evaluate|ablation|levers|worlds|campaign|whiten|distill|compress|finetune]" >&2; exit 2 ;;
+  *) echo "usage: $0 [all|data|train|evaluate|ablation|levers|worlds|campaign|whiten|distill|compress|finetune|spectrum_head]" >&2; exit 2 ;;
 esac

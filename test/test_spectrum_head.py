@@ -136,8 +136,9 @@ def test_bad_settings_and_data_get_clear_errors():
 def test_the_command_fits_a_head_into_a_checkpoint_that_whitening_keeps(tmp_path, capsys):
     """``python -m forestlpr_ros.training.spectrum_head`` on two small simulated worlds: the
     result has ``model.ring_spectrum_dim`` axes in its buffers (the fit's best, not the
-    initial ones; a turned copy of every training BEV beside it), describes with D = output_dim + dim, records the fit in its metadata and
-    keeps the head through a whitening; a GeM checkpoint gets a clear error."""
+    initial ones; a turned copy of every training BEV beside it), describes with D =
+    output_dim + dim, records the fit in its metadata and keeps the head through a
+    whitening; a GeM checkpoint gets a clear error."""
     import dataclasses
     import json
 
