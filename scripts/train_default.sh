@@ -299,14 +299,18 @@ FINETUNE_STEPS=${FINETUNE_STEPS:-600}
 FINETUNE_VAL_PRESETS=${FINETUNE_VAL_PRESETS:-"karawatha anymal venman"}
 FINETUNE_OUT=${FINETUNE_OUT:-$RUNS/finetune}
 
+validation_worlds() {  # the worlds that pick the best step: seed 211, 2 x 200 submaps
+  for preset in $FINETUNE_VAL_PRESETS; do
+    simulate "$preset" 211 2 200 "$DATA/val211"
+  done
+}
+
 finetune() {
   mkdir -p "$FINETUNE_OUT"
   local start
   start=$(earlier_weights "$FINETUNE_FROM" "$FINETUNE_FROM_COMMIT" "$FINETUNE_OUT/start.pt")
   seed_worlds "$FINETUNE_SEEDS" simulate
-  for preset in $FINETUNE_VAL_PRESETS; do
-    simulate "$preset" 211 2 200 "$DATA/val211"
-  done
+  validation_worlds
   $FL train --config config/forestlpr.yaml --set model.depth=4 --set 'model.levels=[2,3,4]' \
     --set model.stem=polar --set model.pooling=rings --set model.whitening=true \
     --set 'model.heading_shifts=[2.0]' "${WORLDS[@]}" --val-dataset "$DATA/val211" \
@@ -335,9 +339,7 @@ spectrum_head() {
   local start
   start=$(earlier_weights "$SPECTRUM_FROM" "$SPECTRUM_FROM_COMMIT" "$SPECTRUM_OUT/start.pt")
   seed_worlds "$SPECTRUM_SEEDS" simulate
-  for preset in $FINETUNE_VAL_PRESETS; do
-    simulate "$preset" 211 2 200 "$DATA/val211"
-  done
+  validation_worlds
   $NICE $PY -m forestlpr_ros.training.spectrum_head --checkpoint "$start" "${WORLDS[@]}" \
     --val-dataset "$DATA/val211" --cache-dir "$CACHE" --out "$SPECTRUM_OUT/shipped.pt" \
     --dim 256 --weight 0.7 --steps 3000 --lr 1e-4 --time-window-s "$TIME_WINDOW_S" \
