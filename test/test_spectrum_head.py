@@ -7,13 +7,13 @@ import pytest
 import torch
 
 from forestlpr_ros.errors import BadConfig, BadDataset
+from forestlpr_ros.training.loss import supervised_contrastive_loss
 from forestlpr_ros.training.spectrum_head import (
     Features,
     HeadSettings,
     combined,
     fit_head,
     pair_labels,
-    supervised_contrastive_loss,
 )
 
 

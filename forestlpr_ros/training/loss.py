@@ -124,6 +124,26 @@ def info_nce_loss(
     return loss, _pair_stats(similarity, positive, negative, usable)
 
 
+def supervised_contrastive_loss(
+    descriptors: torch.Tensor, labels: torch.Tensor, temperature: float
+) -> torch.Tensor:
+    """Supervised contrastive loss (Khosla et al., NeurIPS 2020) over all pairs of a batch:
+    each anchor's positives against all its positives and negatives together,
+    ``-mean_p log(exp(s_p / t) / sum_{p' or n} exp(s / t))`` (labels as
+    :func:`multi_similarity_loss`'s). Unlike in :func:`info_nce_loss`, an anchor's positives
+    sit in each other's denominators too (the loss the spectrum head is fitted with)."""
+    pair_labels_valid(labels)
+    logits = descriptors @ descriptors.T / temperature
+    taking = labels != 0
+    log_share = logits - torch.logsumexp(logits.masked_fill(~taking, -1e9), dim=1, keepdim=True)
+    positive = labels > 0
+    anchors = positive.any(dim=1) & (labels < 0).any(dim=1)
+    if not anchors.any():
+        return logits.sum() * 0.0
+    per_anchor = (log_share * positive).sum(dim=1)[anchors] / positive.sum(dim=1)[anchors]
+    return -per_anchor.mean()
+
+
 def neighbour_ranking_loss(
     descriptors: torch.Tensor, labels: torch.Tensor, *, margin: float = 0.05
 ) -> tuple[torch.Tensor, float]:

@@ -150,22 +150,6 @@ def pair_labels(worlds: np.ndarray, positions: np.ndarray, positive_m: float, ne
     return labels
 
 
-def supervised_contrastive_loss(descriptors: Any, labels: Any, temperature: float) -> Any:
-    """Each anchor's positives against all its positives and negatives (Khosla et al.,
-    NeurIPS 2020): ``-mean_p log(exp(s_p / t) / sum_{p' or n} exp(s / t))``."""
-    import torch
-
-    logits = descriptors @ descriptors.T / temperature
-    taking = labels != 0
-    log_share = logits - torch.logsumexp(logits.masked_fill(~taking, -1e9), dim=1, keepdim=True)
-    positive = labels > 0
-    anchors = positive.any(dim=1) & (labels < 0).any(dim=1)
-    if not anchors.any():
-        return logits.sum() * 0.0
-    per_anchor = (log_share * positive).sum(dim=1)[anchors] / positive.sum(dim=1)[anchors]
-    return -per_anchor.mean()
-
-
 def combined(pooled: Any, spectra: Any, projection: Any, bias: Any, weight: float) -> Any:
     """The descriptor the network's forward gives with the head (see
     ForestLPR.project_spectrum): pooled times sqrt(1 - w) beside the projected spectra."""
@@ -186,6 +170,8 @@ def fit_head(
     ``score`` picks the best map). Returns the best ``projection`` (dim, K), ``bias``
     (dim,), its ``step`` and ``validation``, and the ``curve``."""
     import torch
+
+    from forestlpr_ros.training.loss import supervised_contrastive_loss
 
     worlds = np.unique(train.worlds)
     if len(worlds) < 2:
@@ -310,6 +296,7 @@ def spectrum_head_checkpoint(
             raise BadDataset(f'no sequences under {paths!r}')
         return sequences, extract_features(model, sequences, channels)
 
+    log('describing the training worlds')
     train_sequences, train = features_of(datasets)
     rng = np.random.default_rng(settings.seed)
     copies = []

@@ -767,8 +767,6 @@ def validation_metrics(
     ``score`` (what picks ``best.pt``) is the mean of intra mean R@1, intra mean max F1 and
     inter mean R@1 (whichever exist): the three figures the descriptor is judged on. Until
     session 14 it left out the F1, and a run could climb on recall while its F1 fell."""
-    if not sequences:
-        return {'score': None}
     descriptors = [_describe_array(model, s.slices, channels, bf16=bf16) for s in sequences]
     return descriptor_metrics(
         sequences, descriptors, time_window_s=time_window_s, threshold_m=threshold_m
