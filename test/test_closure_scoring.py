@@ -84,6 +84,7 @@ def test_a_planted_false_closure_costs_precision_and_pose_errors_are_measured():
     assert result.median_translation_error_m == pytest.approx(0.0, abs=1e-9)
     summary = result.summary()
     assert summary['false_closures'] == 1 and summary['recall'] == 1.0
+    assert summary['false_distances_m'] == [40.0]  # how far off the false one is
     assert summary['median_rotation_error_deg'] == 0.0
 
     # a closure for a submap that is no revisit (5) is false and finds nothing; dropping the
@@ -93,6 +94,7 @@ def test_a_planted_false_closure_costs_precision_and_pose_errors_are_measured():
     assert result.found.tolist() == [False, False, False, True, False, False, False]
     empty = evaluate_closures(STAMPS, POSES, [], exclude_recent_s=25)
     assert math.isnan(empty.precision) and empty.recall == 0.0
+    assert empty.summary()['false_distances_m'] == []
 
 
 def test_pose_error_of_a_known_offset():

@@ -181,6 +181,7 @@ def test_evaluate_closures_scores_each_pipeline_and_the_second_session(dataset, 
             assert keys <= set(row)
             assert row['ms_per_submap'] > 0
             assert 0 <= row['false'] <= row['closures']
+            assert len(row['false_distances_m']) == row['false']
         # S-01 goes round twice: its second lap revisits the first one
         assert rows['S-01']['revisits'] > 0
     verified = data['closures']['scancontext']['S-01']

@@ -443,6 +443,7 @@ class ClosureResult:
             'recall': summary['recall'],
             'closures': evaluation.num_closures,
             'false': evaluation.false_closures,
+            'false_distances_m': summary['false_distances_m'],
             'median_translation_error_m': summary['median_translation_error_m'],
             'median_rotation_error_deg': summary['median_rotation_error_deg'],
             'ms_per_submap': round(float(np.median(ms)), 2) if ms.size else None,

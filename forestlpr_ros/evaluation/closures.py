@@ -71,12 +71,21 @@ class ClosureEvaluation:
     def median_rotation_error_deg(self) -> float:
         return _median(self.rotation_error_deg)
 
+    @property
+    def false_distances_m(self) -> list[float | None]:
+        """How far apart the two submaps of each false closure are (m, ascending; None
+        where one has no ground truth): a false closure at 3.1 m is a near miss, one at 20 m
+        a wrong place."""
+        far = np.sort(self.closure_distance_m[~self.closure_true])
+        return [_plain(value) for value in far]
+
     def summary(self) -> dict[str, Any]:
         return {
             'submaps': self.num_submaps,
             'closures': self.num_closures,
             'true_closures': self.true_closures,
             'false_closures': self.false_closures,
+            'false_distances_m': self.false_distances_m,
             'revisits': self.num_revisits,
             'revisits_found': self.found_revisits,
             'precision': _plain(self.precision),
