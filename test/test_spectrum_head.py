@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from forestlpr_ros.errors import BadConfig, BadDataset
-from forestlpr_ros.training.loss import supervised_contrastive_loss
+from forestlpr_ros.training.loss import supervised_contrastive_loss, threshold_loss
 from forestlpr_ros.training.spectrum_head import (
     Features,
     HeadSettings,
@@ -45,6 +45,31 @@ def test_contrastive_loss_falls_as_positives_come_closer():
     )
     none = torch.zeros(3, 3, dtype=torch.long)
     assert float(supervised_contrastive_loss(together, none, 0.1)) == 0.0
+
+
+def test_threshold_loss_asks_one_similarity_to_part_every_positive_from_every_hard_negative():
+    labels = torch.tensor([[0, 1, -1, -1], [1, 0, -1, -1], [-1, -1, 0, 1], [-1, -1, 1, 0]])
+
+    def unit(rows):
+        return torch.nn.functional.normalize(torch.tensor(rows), dim=1)
+
+    # each anchor's positive is nearer than its negatives, but the first pair is less similar
+    # (0.8) than the second pair's hardest negative is to it (0.9): ranked, not parted
+    ranked = unit([[1.0, 0.0], [0.8, 0.6], [0.6, 0.8], [0.436, 0.9]])
+    parted = unit([[1.0, 0.0], [0.99, 0.14], [-0.14, 0.99], [0.0, 1.0]])
+    at = torch.tensor(0.5)
+    assert threshold_loss(parted, labels, at, 0.05) < threshold_loss(ranked, labels, at, 0.05)
+    assert float(threshold_loss(parted, labels, at, 0.05)) < 1e-3
+    # the threshold itself learns: between the positives and the hardest negatives
+    threshold = torch.nn.Parameter(torch.tensor(0.99))
+    optimiser = torch.optim.SGD([threshold], lr=0.01)
+    for _ in range(200):
+        optimiser.zero_grad()
+        threshold_loss(parted, labels, threshold, 0.05).backward()
+        optimiser.step()
+    assert 0.14 < float(threshold.detach()) < 0.99
+    none = torch.zeros(4, 4, dtype=torch.long)
+    assert float(threshold_loss(parted, none, at, 0.05)) == 0.0
 
 
 def synthetic_worlds(seed: int, worlds: int = 4, per_world: int = 120) -> Features:
@@ -118,6 +143,7 @@ def test_the_fit_learns_where_in_a_world_from_the_spectra_and_keeps_its_best_ste
     assert fit['validation']['score'] == max(entry['score'] for entry in fit['curve'])
     assert fit['validation']['score'] > start + 0.15
     assert score(fit['projection'], fit['bias'])['score'] == fit['validation']['score']
+    assert all(0.0 < entry['threshold'] < 1.0 for entry in fit['curve'][1:])
 
 
 def test_bad_settings_and_data_get_clear_errors():

@@ -6,11 +6,14 @@
   multi-similarity loss and a supervised InfoNCE with a temperature. A batch of P x K
   images holds ``P K (K - 1)`` positive and about ``P (P - 1) K^2`` negative pairs, where a
   triplet batch of the same size holds ``B (1 + k)``.
+- A global-threshold loss beside them: one learnt similarity that every positive pair
+  clears and every anchor's hardest negative does not (what max F1 rewards).
 """
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 
 #: Pair label of two places of one environment near enough to share most of their submaps
 #: (``TrainingConfig.neighbour_distance``): only :func:`neighbour_ranking_loss` reads it.
@@ -142,6 +145,28 @@ def supervised_contrastive_loss(
         return logits.sum() * 0.0
     per_anchor = (log_share * positive).sum(dim=1)[anchors] / positive.sum(dim=1)[anchors]
     return -per_anchor.mean()
+
+
+def threshold_loss(
+    descriptors: torch.Tensor, labels: torch.Tensor, threshold: torch.Tensor, temperature: float
+) -> torch.Tensor:
+    """One similarity ``threshold`` for every anchor: each positive pair above it and each
+    anchor's most similar negative below it, ``softplus((t - s_p) / T)`` and ``softplus((s_n^max
+    - t) / T)`` averaged apart. Max F1 sweeps one distance threshold over every query's top-1
+    match; a contrastive loss only ranks each anchor's own pairs, so a place whose top match
+    is false may still sit nearer than another's true one (labels as
+    :func:`multi_similarity_loss`'s; ``threshold`` a learnt scalar)."""
+    pair_labels_valid(labels)
+    similarity = descriptors @ descriptors.T
+    positive = labels > 0
+    negative = labels < 0
+    anchors = negative.any(dim=1)
+    if not positive.any() or not anchors.any():
+        return similarity.sum() * 0.0
+    hardest = similarity.masked_fill(~negative, -2.0).amax(dim=1)[anchors]
+    above = F.softplus((threshold - similarity[positive]) / temperature).mean()
+    below = F.softplus((hardest - threshold) / temperature).mean()
+    return above + below
 
 
 def neighbour_ranking_loss(

@@ -13,8 +13,11 @@ network's frozen features, with every other place of the same world more than
 2. each step takes ``--batch-size`` submaps of ``--worlds-per-step`` training worlds and
    ``--others`` of the rest; pairs of one world within ``--positive-m`` are positives, of
    other worlds or more than ``--negative-m`` apart negatives; the loss is a supervised
-   contrastive one (temperature ``--temperature``) on the whole descriptor, the pooled part
-   fixed, the map starting from the spectra's leading principal axes;
+   contrastive one (temperature ``--temperature``) on the whole descriptor, plus
+   ``--threshold-weight`` times a loss that puts one learnt similarity between every
+   positive pair and every anchor's hardest negative (max F1 sweeps one threshold over all
+   queries); the pooled part fixed, the map starting from the spectra's leading principal
+   axes;
 3. every ``--validate-every`` steps the descriptor is scored on the validation worlds (the
    training's ``score``); the best map is kept.
 
@@ -59,6 +62,12 @@ class HeadSettings:
     lr: float = setting(3e-4, '(0, 1]', 'AdamW learning rate')
     weight_decay: float = setting(1e-4, '[0, 1]', 'AdamW weight decay')
     temperature: float = setting(0.05, '(0, 10]', "the contrastive loss's temperature")
+    threshold_weight: float = setting(
+        1.0, '[0, 100]', 'weight of the global-threshold loss (training.loss.threshold_loss)'
+    )
+    threshold_temperature: float = setting(
+        0.05, '(0, 10]', "the global-threshold loss's temperature"
+    )
     positive_m: float = setting(3.0, '(0, 100]', 'pairs of one world this near: positives (m)')
     negative_m: float = setting(8.0, '(0, 1000]', 'pairs of one world this far: negatives (m)')
     batch_size: int = setting(192, '[2, 100000]', 'submaps of each chosen world per step')
@@ -171,7 +180,7 @@ def fit_head(
     (dim,), its ``step`` and ``validation``, and the ``curve``."""
     import torch
 
-    from forestlpr_ros.training.loss import supervised_contrastive_loss
+    from forestlpr_ros.training.loss import supervised_contrastive_loss, threshold_loss
 
     worlds = np.unique(train.worlds)
     if len(worlds) < 2:
@@ -193,9 +202,9 @@ def fit_head(
         )
     projection = torch.nn.Parameter(axes[: settings.dim].float().clone())
     bias = torch.nn.Parameter(-(mean.float() @ projection.detach().T))
-    optimiser = torch.optim.AdamW(
-        [projection, bias], lr=settings.lr, weight_decay=settings.weight_decay
-    )
+    threshold = torch.nn.Parameter(torch.tensor(0.5))
+    learnt = [projection, bias] + ([threshold] if settings.threshold_weight else [])
+    optimiser = torch.optim.AdamW(learnt, lr=settings.lr, weight_decay=settings.weight_decay)
     members = {w: np.flatnonzero(train.worlds == w) for w in worlds}
 
     def validate(step: int) -> dict[str, Any]:
@@ -240,12 +249,17 @@ def fit_head(
         )
         descriptors = combined(pooled[picked], spectra[picked], projection, bias, settings.weight)
         loss = supervised_contrastive_loss(descriptors, labels, settings.temperature)
+        if settings.threshold_weight:
+            loss = loss + settings.threshold_weight * threshold_loss(
+                descriptors, labels, threshold, settings.threshold_temperature
+            )
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
         if step % settings.validate_every == 0 or step == settings.steps:
             entry = validate(step)
             entry['loss'] = float(loss.detach())
+            entry['threshold'] = float(threshold.detach())
             if entry['score'] is not None and (
                 best['score'] is None or entry['score'] > best['score']
             ):
