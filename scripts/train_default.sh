@@ -323,12 +323,14 @@ finetune() {
     --occlusion-probability 0.3 --density-dropout 0.05 --resume
 }
 
-# The shipped weights since session 15: the session-12 weights (SPECTRUM_FROM, read from git
+# The shipped weights since session 16: the session-12 weights (SPECTRUM_FROM, read from git
 # when unset) with a learned head on their ring spectra (forestlpr_ros.training.spectrum_head:
-# 256 axes, w 0.7, supervised contrastive with same-world negatives > 8 m, lr 1e-4, 3000
-# steps on frozen features of the 16 worlds of seeds 101-104, the best validation step on
-# the seed-211 worlds kept): $SPECTRUM_OUT/shipped.pt. Measured 2026-12-17 on the 2-core AMD
-# EPYC: 3 min 20 s in all (the description of 6000 cached submaps included).
+# 256 axes, w 0.7, supervised contrastive with same-world negatives > 8 m plus the
+# global-threshold loss (weight 1), lr 1e-4, 4000 steps on frozen features of the 16 worlds
+# of seeds 101-104, the best validation step on the seed-211 worlds kept):
+# $SPECTRUM_OUT/shipped.pt. Session 15's head: the same with --threshold-weight 0 --steps
+# 3000. Measured 2026-12-18 on the 2-core AMD EPYC: 4 min 6 s in all (the description of
+# 6000 cached submaps included).
 SPECTRUM_FROM=${SPECTRUM_FROM:-}
 SPECTRUM_FROM_COMMIT=${SPECTRUM_FROM_COMMIT:-5577e03}
 SPECTRUM_SEEDS=${SPECTRUM_SEEDS:-"101 102 103 104"}
@@ -342,8 +344,8 @@ spectrum_head() {
   validation_worlds
   $NICE $PY -m forestlpr_ros.training.spectrum_head --checkpoint "$start" "${WORLDS[@]}" \
     --val-dataset "$DATA/val211" --cache-dir "$CACHE" --out "$SPECTRUM_OUT/shipped.pt" \
-    --dim 256 --weight 0.7 --steps 3000 --lr 1e-4 --time-window-s "$TIME_WINDOW_S" \
-    --threads "${CAMPAIGN_THREADS:-2}" --json > "$SPECTRUM_OUT/fit.json"
+    --dim 256 --weight 0.7 --steps 4000 --lr 1e-4 --threshold-weight 1 \
+    --time-window-s "$TIME_WINDOW_S" --threads "${CAMPAIGN_THREADS:-2}" --json > "$SPECTRUM_OUT/fit.json"
 }
 
 train() {
