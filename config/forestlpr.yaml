@@ -65,6 +65,7 @@ model:
   ring_spectrum: 0.7
   ring_spectrum_harmonics: 6
   ring_spectrum_dim: 256
+  ring_spectrum_reduce: false
 database:
   index: flat
   hnsw_m: 32

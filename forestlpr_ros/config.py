@@ -214,6 +214,10 @@ class ModelConfig:
     (harmonics + 1) x the reduced channels, or by ``ring_spectrum_dim`` when the spectra are
     projected on that many learned axes (a linear head fitted on training worlds after
     training, forestlpr_ros.training.spectrum_head; identity-like until fitted).
+    ``ring_spectrum_reduce``: the head also holds its own linear reduction of the tokens to
+    the reduced channels, fitted with it (a copy of the ring pooling's until then): the
+    pooling's reduction was trained for the mean and the first harmonics of a ring, not for
+    how a place differs from its neighbours a few metres away.
     """
 
     WHERE: ClassVar[str] = 'model'
@@ -266,6 +270,12 @@ class ModelConfig:
         '[0, 16384]',
         'with ring_spectrum: learned axes the spectra are projected on (0: raw)',
     )
+    ring_spectrum_reduce: bool = setting(
+        False,
+        '',
+        "with ring_spectrum_dim: the spectra read the tokens through the head's own learned "
+        "reduction instead of the ring pooling's",
+    )
 
     def __post_init__(self) -> None:
         self.levels = tuple(self.levels)
@@ -305,6 +315,11 @@ class ModelConfig:
         require(
             self.ring_spectrum_dim == 0 or self.ring_spectrum > 0,
             'model.ring_spectrum_dim needs model.ring_spectrum > 0 (it projects the spectra)',
+        )
+        require(
+            not self.ring_spectrum_reduce or self.ring_spectrum_dim > 0,
+            'model.ring_spectrum_reduce needs model.ring_spectrum_dim > 0 (it is fitted with '
+            'the head)',
         )
         require(
             self.ring_spectrum == 0 or self.ring_spectrum_harmonics <= sectors // 2,

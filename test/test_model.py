@@ -504,6 +504,39 @@ def test_ring_spectrum_head_projects_the_spectra_as_the_fit_computes_them():
         tiny('single', stem='polar', pooling='rings', ring_spectrum_dim=6)
 
 
+def test_the_heads_own_token_reduction_reads_the_tokens_the_fit_keeps():
+    """``model.ring_spectrum_reduce``: the spectra read the tokens through the head's own
+    reduction, a copy of the ring pooling's until fitted (the same descriptor then); the
+    tokens of ``forward_with_tokens`` through ``token_spectra`` are the spectra the
+    descriptor projects, with any reduction; a turn by whole sectors still changes nothing;
+    the option needs the head."""
+    from forestlpr_ros.training.spectrum_head import combined
+
+    common = dict(
+        stem='polar', pooling='rings', ring_spectrum=0.7, ring_spectrum_harmonics=2,
+        ring_spectrum_dim=6,
+    )  # fmt: skip
+    plain = build_model(tiny('single', **common), 5, seed=0).eval()
+    own = build_model(tiny('single', ring_spectrum_reduce=True, **common), 5, seed=0).eval()
+    slices = F.avg_pool2d(bev_batch(3, 5, 32), 3, 1, 1) * 5.0
+    with torch.no_grad():
+        torch.testing.assert_close(own(slices), plain(slices), rtol=0, atol=1e-6)
+        own.spectrum_reduce_weight.normal_(0.0, 0.2)
+        own.spectrum_reduce_bias.normal_(0.0, 0.1)
+        out, tokens = own.forward_with_tokens(slices)
+        torch.testing.assert_close(out, own(slices), rtol=0, atol=1e-6)
+        assert tokens.shape[:2] == (3, 1) and tokens.shape[2] == 4 * 4
+        assert (out - plain(slices)).abs().max() > 1e-3
+        spectra = own.token_spectra(tokens, own.spectrum_reduction())
+        pooled = out[:, :16] / math.sqrt(0.3)
+        expected = combined(pooled, spectra, own.spectrum_projection, own.spectrum_bias, 0.7)
+        torch.testing.assert_close(out, expected, rtol=0, atol=1e-5)
+        turned = torch.rot90(slices, 1, dims=(2, 3))
+        torch.testing.assert_close(own(turned), out, rtol=0, atol=2e-5)
+    with pytest.raises(BadConfig, match='ring_spectrum_reduce'):
+        tiny('single', stem='polar', pooling='rings', ring_spectrum=0.7, ring_spectrum_reduce=True)
+
+
 def test_polar_image_rows_are_rings_and_a_turn_shifts_its_columns():
     from forestlpr_ros.model.network import PolarStem
 

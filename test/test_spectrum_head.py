@@ -128,7 +128,7 @@ def test_the_fit_learns_where_in_a_world_from_the_spectra_and_keeps_its_best_ste
         dim=4, weight=0.7, steps=150, lr=3e-2, batch_size=96, others=32, validate_every=50
     )
 
-    def score(projection, bias):
+    def score(projection, bias, reduction):
         return {
             'score': nearest_place_hits(val, projection, bias, settings.weight),
             'intra_r1': 0.0,
@@ -142,7 +142,7 @@ def test_the_fit_learns_where_in_a_world_from_the_spectra_and_keeps_its_best_ste
     start = fit['curve'][0]['score']
     assert fit['validation']['score'] == max(entry['score'] for entry in fit['curve'])
     assert fit['validation']['score'] > start + 0.15
-    assert score(fit['projection'], fit['bias'])['score'] == fit['validation']['score']
+    assert score(fit['projection'], fit['bias'], None)['score'] == fit['validation']['score']
     assert all(0.0 < entry['threshold'] < 1.0 for entry in fit['curve'][1:])
 
 
@@ -227,6 +227,21 @@ def test_the_command_fits_a_head_into_a_checkpoint_that_whitening_keeps(tmp_path
     kept = load_checkpoint(whitened)
     assert kept.config.model.whitening and kept.config.model.ring_spectrum_dim == 4
     assert torch.equal(kept.model.spectrum_projection, projection)
+    learnt = tmp_path / 'reduced.pt'
+    code = main(['--checkpoint', str(source), '--dataset', roots[0], '--dataset', roots[1],
+                 '--val-dataset', roots[1], '--out', str(learnt), '--learn-reduce', '--lr',
+                 '1e-2', *common])  # fmt: skip
+    assert code == 0, capsys.readouterr().err
+    reduced = load_checkpoint(learnt)
+    assert reduced.config.model.ring_spectrum_reduce
+    assert reduced.metadata['spectrum_head']['settings']['learn_reduce']
+    pooling = reduced.model.ring_pooling.reduce.weight
+    assert reduced.model.spectrum_reduce_weight.shape == pooling.shape
+    # the best step's reduction is kept: the pooling's own at step 0, a moved one after it
+    moved = not torch.equal(reduced.model.spectrum_reduce_weight, pooling)
+    assert moved == (reduced.metadata['spectrum_head']['step'] > 0)
+    with torch.no_grad():
+        assert reduced.model(torch.rand(2, 5, 40, 40)).shape == (2, config.model.output_dim + 4)
     gem = tmp_path / 'gem.pt'
     save_checkpoint(gem, build_model(TINY_MODEL, 5, seed=0), ForestLPRConfig(model=TINY_MODEL))
     refused = tmp_path / 'no.pt'

@@ -50,6 +50,7 @@ LATER_MODEL_SETTINGS: dict[str, Any] = {
     'ring_spectrum': 0.0,
     'ring_spectrum_harmonics': 6,
     'ring_spectrum_dim': 0,
+    'ring_spectrum_reduce': False,
 }
 
 

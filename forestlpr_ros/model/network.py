@@ -172,14 +172,25 @@ class RingPooling(nn.Module):
     def spectrum_dim(self, harmonics: int) -> int:
         return self.rings * (harmonics + 1) * self.reduce.out_features
 
-    def spectrum(self, patches: torch.Tensor, harmonics: int) -> torch.Tensor:
+    def spectrum(
+        self,
+        patches: torch.Tensor,
+        harmonics: int,
+        reduction: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
         """``(B, R * S, F)`` -> ``(B, R * (K + 1) * E)`` unit rows: per ring and reduced
         channel the magnitudes of circular harmonics 0..K over the sectors. The mean and the
         first harmonics above summarise a ring; the higher ones keep how its content is laid
         out around the sensor (trunks every 60 degrees or one cluster), which tells apart two
-        places of one forest a few metres apart, where GeM sees the same trees."""
+        places of one forest a few metres apart, where GeM sees the same trees. ``reduction``
+        (weight (E, F), bias (E,)): another reduction of the tokens than :attr:`reduce`."""
         batch = patches.shape[0]
-        x = self.reduce(patches).reshape(batch, self.rings, self.sectors, -1)
+        if reduction is None:
+            x = self.reduce(patches)
+        else:
+            weight, bias = reduction
+            x = F.linear(patches, weight.to(patches.dtype), bias.to(patches.dtype))
+        x = x.reshape(batch, self.rings, self.sectors, -1)
         spectra = torch.fft.rfft(x.float(), dim=2)[:, :, : harmonics + 1].abs()
         return F.normalize(spectra.flatten(1), dim=-1).to(patches.dtype)
 
@@ -467,6 +478,11 @@ class ForestLPR(nn.Module):
             raw = self.ring_pooling.spectrum_dim(config.ring_spectrum_harmonics)
             self.register_buffer('spectrum_projection', torch.eye(config.ring_spectrum_dim, raw))
             self.register_buffer('spectrum_bias', torch.zeros(config.ring_spectrum_dim))
+            if config.ring_spectrum_reduce:
+                # fitted with the head; the ring pooling's own reduction until then
+                reduce = self.ring_pooling.reduce
+                self.register_buffer('spectrum_reduce_weight', reduce.weight.detach().clone())
+                self.register_buffer('spectrum_reduce_bias', reduce.bias.detach().clone())
         if config.whitening:
             # fitted after training (forestlpr_ros.training.whitening); identity until then
             self.register_buffer('whitening_mean', torch.zeros(config.output_dim))
@@ -569,6 +585,30 @@ class ForestLPR(nn.Module):
         return descriptor
 
     def forward(self, slices: torch.Tensor) -> torch.Tensor:
+        descriptor, fused, batch = self._pooled_and_fused(slices)
+        return self._with_spectrum(descriptor, fused, batch)
+
+    def forward_with_tokens(self, slices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The descriptor and the tokens its ring spectra read, ``(B, Q, R * S, F)`` for the
+        Q copies of each submap (the spectrum head's fit learns a reduction of them)."""
+        descriptor, fused, batch = self._pooled_and_fused(slices)
+        tokens = fused[:, 2:]
+        tokens = tokens.reshape(-1, batch, *tokens.shape[1:]).transpose(0, 1)
+        return self._with_spectrum(descriptor, fused, batch), tokens
+
+    def token_spectra(
+        self, tokens: torch.Tensor, reduction: tuple[torch.Tensor, torch.Tensor] | None = None
+    ) -> torch.Tensor:
+        """``(B, Q, R * S, F)`` tokens (:meth:`forward_with_tokens`) -> ``(B, K)`` unit raw
+        ring spectra, the mean over the Q copies, as the descriptor's spectrum part reads
+        them before its projection (``reduction``: another reduction of the tokens)."""
+        batch = tokens.shape[0]
+        copy_major = tokens.transpose(0, 1).reshape(-1, *tokens.shape[2:])
+        harmonics = self.config.ring_spectrum_harmonics
+        return mean_of_copies(self.ring_pooling.spectrum(copy_major, harmonics, reduction), batch)
+
+    def _pooled_and_fused(self, slices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, int]:
+        """The pooled descriptor ``(B, D0)``, the fused tokens of every copy and B."""
         self._check_input(slices)
         if self.config.canonical_yaw:
             angles = canonical_angles(slices, self.config.canonical_yaw).to(slices.dtype)
@@ -584,18 +624,31 @@ class ForestLPR(nn.Module):
         tokens = tokens.reshape(copies, -1, *tokens.shape[1:])
         fused = self.fuse(tokens)
         descriptor = self.aggregate(fused, phases)
-        descriptor = mean_of_copies(descriptor, batch)
+        return mean_of_copies(descriptor, batch), fused, batch
+
+    def _with_spectrum(self, descriptor: torch.Tensor, fused: torch.Tensor, batch: int):
+        """The pooled descriptor beside the ring spectra of every copy's tokens (with
+        ``model.ring_spectrum``), or alone."""
         weight = self.config.ring_spectrum
-        if weight and self.ring_pooling is not None:
-            harmonics = self.config.ring_spectrum_harmonics
-            # every heading copy and phase, like the pooled part
-            spectrum = mean_of_copies(self.ring_pooling.spectrum(fused[:, 2:], harmonics), batch)
-            if self.config.ring_spectrum_dim:
-                spectrum = self.project_spectrum(spectrum)
-            descriptor = torch.cat(
-                [descriptor * math.sqrt(1.0 - weight), spectrum * math.sqrt(weight)], dim=-1
-            )
-        return descriptor
+        if not weight or self.ring_pooling is None:
+            return descriptor
+        harmonics = self.config.ring_spectrum_harmonics
+        # every heading copy and phase, like the pooled part
+        spectrum = mean_of_copies(
+            self.ring_pooling.spectrum(fused[:, 2:], harmonics, self.spectrum_reduction()), batch
+        )
+        if self.config.ring_spectrum_dim:
+            spectrum = self.project_spectrum(spectrum)
+        return torch.cat(
+            [descriptor * math.sqrt(1.0 - weight), spectrum * math.sqrt(weight)], dim=-1
+        )
+
+    def spectrum_reduction(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The head's own (weight, bias) reduction of the tokens for the spectra
+        (``model.ring_spectrum_reduce``), or None for the ring pooling's."""
+        if not self.config.ring_spectrum_reduce:
+            return None
+        return self.spectrum_reduce_weight, self.spectrum_reduce_bias
 
     def project_spectrum(self, spectrum: torch.Tensor) -> torch.Tensor:
         """Unit raw ring spectra ``(B, K)`` -> unit ``(B, ring_spectrum_dim)`` on the learned

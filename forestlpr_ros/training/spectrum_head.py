@@ -77,6 +77,12 @@ class HeadSettings:
     turned_copies: int = setting(
         0, '[0, 64]', 'copies of every training BEV turned by a random yaw (positives of it)'
     )
+    learn_reduce: bool = setting(
+        False,
+        '',
+        "fit the head's own reduction of the tokens too (model.ring_spectrum_reduce); the "
+        'features then hold every token: ~0.5 MB per submap of the cpu preset',
+    )
     seed: int = setting(0, '[0, 4294967295]', 'random seed (batches, turns)')
 
     def __post_init__(self) -> None:
@@ -91,34 +97,50 @@ class HeadSettings:
 @dataclasses.dataclass
 class Features:
     """Frozen features of cached sequences: the pooled descriptor (N, D) and the raw ring
-    spectra (N, K), unit rows, with each submap's world, x-y position and sequence."""
+    spectra (N, K), unit rows, with each submap's world, x-y position and sequence; with
+    ``tokens`` (N, Q, R * S, F) float16 the tokens the spectra read
+    (ForestLPR.forward_with_tokens)."""
 
     pooled: np.ndarray
     spectra: np.ndarray
     worlds: np.ndarray
     positions: np.ndarray
     lengths: list[int]
+    tokens: np.ndarray | None = None
 
 
 def describing_config(model_config: Any) -> Any:
     """The model configuration that describes a submap as [pooled, raw spectra] (weight 1/2,
     so that both parts come back unscaled by sqrt(2))."""
-    return dataclasses.replace(model_config, ring_spectrum=0.5, ring_spectrum_dim=0)
+    return dataclasses.replace(
+        model_config, ring_spectrum=0.5, ring_spectrum_dim=0, ring_spectrum_reduce=False
+    )
 
 
 def extract_features(
-    model: Any, sequences: list[Any], channels: slice, turns: list[np.ndarray] | None = None
+    model: Any,
+    sequences: list[Any],
+    channels: slice,
+    turns: list[np.ndarray] | None = None,
+    *,
+    keep_tokens: bool = False,
 ) -> Features:
     """:class:`Features` of ``sequences`` by ``model`` (built with :func:`describing_config`);
-    with ``turns`` (per sequence, (N,) radians) of their BEVs turned by those yaws."""
+    with ``turns`` (per sequence, (N,) radians) of their BEVs turned by those yaws; with
+    ``keep_tokens`` their tokens too."""
     from forestlpr_ros.training.trainer import _describe_array
     from forestlpr_ros.training.whitening import describe_turned
 
+    if keep_tokens and turns is not None:
+        raise BadDataset('the tokens are kept for unturned BEVs only')
     pooled_dim = model.config.output_dim
-    pooled, spectra, worlds, positions = [], [], [], []
+    pooled, spectra, worlds, positions, tokens = [], [], [], [], []
     names = {env: k for k, env in enumerate(sorted({s.env for s in sequences}))}
     for k, sequence in enumerate(sequences):
-        if turns is None:
+        if keep_tokens:
+            described, kept = _describe_with_tokens(model, sequence.slices, channels)
+            tokens.append(kept)
+        elif turns is None:
             described = _describe_array(model, sequence.slices, channels)
         else:
             described = describe_turned(model, sequence.slices, channels, turns[k])
@@ -133,17 +155,40 @@ def extract_features(
         np.concatenate(worlds),
         np.concatenate(positions),
         [len(s) for s in sequences],
+        np.concatenate(tokens) if keep_tokens else None,
     )
+
+
+def _describe_with_tokens(
+    model: Any, images: np.ndarray, channels: slice, batch_size: int = 16
+) -> tuple[np.ndarray, np.ndarray]:
+    """Cached images -> (N, D) unit descriptors and (N, Q, R * S, F) float16 tokens."""
+    import torch
+    import torch.nn.functional as F
+
+    from forestlpr_ros.training.data import decode_bev
+
+    described, tokens = [], []
+    model.eval()
+    with torch.no_grad():
+        for i in range(0, images.shape[0], batch_size):
+            batch = torch.from_numpy(decode_bev(images[i : i + batch_size, channels]))
+            descriptors, kept = model.forward_with_tokens(batch)
+            described.append(F.normalize(descriptors.float(), dim=-1).numpy())
+            tokens.append(kept.to(torch.float16).numpy())
+    return np.concatenate(described), np.concatenate(tokens)
 
 
 def concatenated(parts: list[Features]) -> Features:
     """One :class:`Features` of several (a training set and its turned copies)."""
+    with_tokens = all(p.tokens is not None for p in parts)
     return Features(
         np.concatenate([p.pooled for p in parts]),
         np.concatenate([p.spectra for p in parts]),
         np.concatenate([p.worlds for p in parts]),
         np.concatenate([p.positions for p in parts]),
         [n for p in parts for n in p.lengths],
+        np.concatenate([p.tokens for p in parts]) if with_tokens else None,
     )
 
 
@@ -172,12 +217,18 @@ def combined(pooled: Any, spectra: Any, projection: Any, bias: Any, weight: floa
 def fit_head(
     train: Features,
     settings: HeadSettings,
-    score: Callable[[Any, Any], dict[str, Any]],
+    score: Callable[[Any, Any, Any], dict[str, Any]],
     log: Callable[[str], None] = lambda _: None,
+    *,
+    token_spectra: Callable[[Any, Any], Any] | None = None,
+    reduction: tuple[Any, Any] | None = None,
 ) -> dict[str, Any]:
-    """Train the map on ``train``; ``score(projection, bias)`` is the validation (its
-    ``score`` picks the best map). Returns the best ``projection`` (dim, K), ``bias``
-    (dim,), its ``step`` and ``validation``, and the ``curve``."""
+    """Train the map on ``train``; ``score(projection, bias, reduction)`` is the validation
+    (its ``score`` picks the best map; ``reduction`` None unless learnt). Returns the best
+    ``projection`` (dim, K), ``bias`` (dim,), ``reduction``, its ``step`` and
+    ``validation``, and the ``curve``. With ``settings.learn_reduce`` the tokens' reduction
+    (weight (E, F), bias (E,)) is learnt too, from ``reduction``; ``token_spectra(tokens,
+    reduction)`` gives the raw spectra of ``train.tokens`` rows (ForestLPR.token_spectra)."""
     import torch
 
     from forestlpr_ros.training.loss import supervised_contrastive_loss, threshold_loss
@@ -190,6 +241,10 @@ def fit_head(
             f'worlds_per_step {settings.worlds_per_step!r} leaves no other world of '
             f'{len(worlds)!r}'
         )
+    if settings.learn_reduce and (
+        train.tokens is None or token_spectra is None or reduction is None
+    ):
+        raise BadDataset('learning the reduction needs the tokens, token_spectra and a start')
     torch.manual_seed(settings.seed)
     rng = np.random.default_rng(settings.seed)
     spectra = torch.from_numpy(train.spectra)
@@ -204,12 +259,20 @@ def fit_head(
     bias = torch.nn.Parameter(-(mean.float() @ projection.detach().T))
     threshold = torch.nn.Parameter(torch.tensor(0.5))
     learnt = [projection, bias] + ([threshold] if settings.threshold_weight else [])
+    reduce_state = None
+    if settings.learn_reduce:
+        reduce_state = tuple(torch.nn.Parameter(p.detach().float().clone()) for p in reduction)
+        learnt += list(reduce_state)
     optimiser = torch.optim.AdamW(learnt, lr=settings.lr, weight_decay=settings.weight_decay)
     members = {w: np.flatnonzero(train.worlds == w) for w in worlds}
 
+    def current() -> tuple[Any, Any, Any]:
+        reduced = None if reduce_state is None else tuple(p.detach() for p in reduce_state)
+        return projection.detach(), bias.detach(), reduced
+
     def validate(step: int) -> dict[str, Any]:
         with torch.no_grad():
-            result = score(projection.detach(), bias.detach())
+            result = score(*current())
         entry = {'step': step, 'minutes': round((time.perf_counter() - started) / 60.0, 3)}
         entry.update({k: result.get(k) for k in ('score', 'intra_r1', 'intra_f1', 'inter_r1')})
         curve.append(entry)
@@ -229,7 +292,16 @@ def fit_head(
     started = time.perf_counter()
     curve: list[dict[str, Any]] = []
     best = validate(0)
-    best_state = (projection.detach().clone(), bias.detach().clone())
+
+    def kept() -> tuple[Any, Any, Any]:
+        projected, biased, reduced = current()
+        return (
+            projected.clone(),
+            biased.clone(),
+            None if reduced is None else tuple(p.clone() for p in reduced),
+        )
+
+    best_state = kept()
     for step in range(1, settings.steps + 1):
         chosen = rng.choice(worlds, settings.worlds_per_step, replace=False)
         own = [
@@ -247,7 +319,12 @@ def fit_head(
                 settings.negative_m,
             )
         )
-        descriptors = combined(pooled[picked], spectra[picked], projection, bias, settings.weight)
+        if reduce_state is None:
+            batch_spectra = spectra[picked]
+        else:
+            tokens = torch.from_numpy(train.tokens[picked]).float()
+            batch_spectra = token_spectra(tokens, reduce_state)
+        descriptors = combined(pooled[picked], batch_spectra, projection, bias, settings.weight)
         loss = supervised_contrastive_loss(descriptors, labels, settings.temperature)
         if settings.threshold_weight:
             loss = loss + settings.threshold_weight * threshold_loss(
@@ -264,10 +341,11 @@ def fit_head(
                 best['score'] is None or entry['score'] > best['score']
             ):
                 best = entry
-                best_state = (projection.detach().clone(), bias.detach().clone())
+                best_state = kept()
     return {
         'projection': best_state[0],
         'bias': best_state[1],
+        'reduction': best_state[2],
         'step': best['step'],
         'validation': best,
         'curve': curve,
@@ -308,7 +386,8 @@ def spectrum_head_checkpoint(
         sequences = load_cached_dataset(paths, base, cache_dir, voxel_size=2.0, progress=progress)
         if not sequences:
             raise BadDataset(f'no sequences under {paths!r}')
-        return sequences, extract_features(model, sequences, channels)
+        features = extract_features(model, sequences, channels, keep_tokens=settings.learn_reduce)
+        return sequences, features
 
     log('describing the training worlds')
     train_sequences, train = features_of(datasets)
@@ -322,21 +401,46 @@ def spectrum_head_checkpoint(
     val_sequences, val = features_of(val_datasets)
     val_pooled, val_spectra = torch.from_numpy(val.pooled), torch.from_numpy(val.spectra)
 
-    def score(projection: Any, bias: Any) -> dict[str, Any]:
-        described = combined(val_pooled, val_spectra, projection, bias, settings.weight).numpy()
+    def token_spectra(tokens: Any, reduction: Any) -> Any:
+        return model.token_spectra(tokens, reduction)
+
+    def spectra_of(tokens: np.ndarray, reduction: Any) -> Any:
+        parts = [
+            token_spectra(torch.from_numpy(tokens[i : i + 256]).float(), reduction)
+            for i in range(0, len(tokens), 256)
+        ]
+        return torch.cat(parts)
+
+    def score(projection: Any, bias: Any, reduction: Any) -> dict[str, Any]:
+        spectra = val_spectra if reduction is None else spectra_of(val.tokens, reduction)
+        described = combined(val_pooled, spectra, projection, bias, settings.weight).numpy()
         parts = np.split(described, np.cumsum(val.lengths)[:-1])
         return descriptor_metrics(
             val_sequences, parts, time_window_s=time_window_s, threshold_m=threshold_m
         )
 
-    fit = fit_head(train, settings, score, log)
+    pooling = model.ring_pooling.reduce
+    fit = fit_head(
+        train,
+        settings,
+        score,
+        log,
+        token_spectra=token_spectra,
+        reduction=(pooling.weight.detach(), pooling.bias.detach()),
+    )
     head_config = dataclasses.replace(
-        config.model, ring_spectrum=settings.weight, ring_spectrum_dim=settings.dim
+        config.model,
+        ring_spectrum=settings.weight,
+        ring_spectrum_dim=settings.dim,
+        ring_spectrum_reduce=settings.learn_reduce,
     )
     result = rebuilt(loaded.model, head_config, config.bev.num_slices)
     with torch.no_grad():
         result.spectrum_projection.copy_(fit['projection'])
         result.spectrum_bias.copy_(fit['bias'])
+        if fit['reduction'] is not None:
+            result.spectrum_reduce_weight.copy_(fit['reduction'][0])
+            result.spectrum_reduce_bias.copy_(fit['reduction'][1])
     fitted = {
         'source': str(checkpoint),
         'source_digest': loaded.weights_digest,
@@ -363,11 +467,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--cache-dir', required=True, metavar='DIR')
     parser.add_argument('--out', required=True, metavar='FILE')
     for field in dataclasses.fields(HeadSettings):
+        flag = '--' + field.name.replace('_', '-')
+        if isinstance(field.default, bool):
+            parser.add_argument(flag, action='store_true', help=field.metadata['doc'])
+            continue
         parser.add_argument(
-            '--' + field.name.replace('_', '-'),
-            type=type(field.default),
-            default=field.default,
-            help=field.metadata['doc'],
+            flag, type=type(field.default), default=field.default, help=field.metadata['doc']
         )
     parser.add_argument('--time-window-s', type=float, default=30.0)
     parser.add_argument('--threads', type=int, default=0)
