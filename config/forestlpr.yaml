@@ -65,7 +65,7 @@ model:
   ring_spectrum: 0.7
   ring_spectrum_harmonics: 6
   ring_spectrum_dim: 256
-  ring_spectrum_reduce: false
+  ring_spectrum_reduce: true
 database:
   index: flat
   hnsw_m: 32

@@ -323,14 +323,17 @@ finetune() {
     --occlusion-probability 0.3 --density-dropout 0.05 --resume
 }
 
-# The shipped weights since session 16: the session-12 weights (SPECTRUM_FROM, read from git
+# The shipped weights since session 17: the session-12 weights (SPECTRUM_FROM, read from git
 # when unset) with a learned head on their ring spectra (forestlpr_ros.training.spectrum_head:
 # 256 axes, w 0.7, supervised contrastive with same-world negatives > 8 m plus the
-# global-threshold loss (weight 1), lr 1e-4, 4000 steps on frozen features of the 16 worlds
-# of seeds 101-104, the best validation step on the seed-211 worlds kept):
-# $SPECTRUM_OUT/shipped.pt. Session 15's head: the same with --threshold-weight 0 --steps
-# 3000. Measured 2026-12-18 on the 2-core AMD EPYC: 4 min 6 s in all (the description of
-# 6000 cached submaps included).
+# global-threshold loss (weight 1), the head's own reduction of the tokens learnt with it
+# (--learn-reduce), lr 1e-4, 3000 steps on frozen features of the 16 worlds of seeds 101-104,
+# the best validation step on the seed-211 worlds kept): $SPECTRUM_OUT/shipped.pt. Session
+# 16's head: the same without --learn-reduce and with --steps 4000; session 15's: also
+# --threshold-weight 0 --steps 3000. Measured 2026-12-18 on the 2-core AMX Xeon: 17 min for
+# the fit (the description of 6000 cached submaps with their tokens, 3 GB, included);
+# session 16's recipe 1 min 3 s there, 4 min 6 s on the 2-core AMD EPYC. The result is the
+# same to the last bit only on the same CPU kind (the fp32 kernels differ between them).
 SPECTRUM_FROM=${SPECTRUM_FROM:-}
 SPECTRUM_FROM_COMMIT=${SPECTRUM_FROM_COMMIT:-5577e03}
 SPECTRUM_SEEDS=${SPECTRUM_SEEDS:-"101 102 103 104"}
@@ -344,7 +347,7 @@ spectrum_head() {
   validation_worlds
   $NICE $PY -m forestlpr_ros.training.spectrum_head --checkpoint "$start" "${WORLDS[@]}" \
     --val-dataset "$DATA/val211" --cache-dir "$CACHE" --out "$SPECTRUM_OUT/shipped.pt" \
-    --dim 256 --weight 0.7 --steps 4000 --lr 1e-4 --threshold-weight 1 \
+    --dim 256 --weight 0.7 --steps 3000 --lr 1e-4 --threshold-weight 1 --learn-reduce \
     --time-window-s "$TIME_WINDOW_S" --threads "${CAMPAIGN_THREADS:-2}" --json > "$SPECTRUM_OUT/fit.json"
 }
 
