@@ -602,8 +602,17 @@ class ForestLPR(nn.Module):
         """``(B, Q, R * S, F)`` tokens (:meth:`forward_with_tokens`) -> ``(B, K)`` unit raw
         ring spectra, the mean over the Q copies, as the descriptor's spectrum part reads
         them before its projection (``reduction``: another reduction of the tokens)."""
-        batch = tokens.shape[0]
         copy_major = tokens.transpose(0, 1).reshape(-1, *tokens.shape[2:])
+        return self._copies_spectra(copy_major, tokens.shape[0], reduction)
+
+    def _copies_spectra(
+        self,
+        copy_major: torch.Tensor,
+        batch: int,
+        reduction: tuple[torch.Tensor, torch.Tensor] | None,
+    ) -> torch.Tensor:
+        """``(Q B, R * S, F)`` copy-major tokens -> ``(B, K)``: the unit raw spectra of every
+        heading copy and phase, averaged like the pooled part."""
         harmonics = self.config.ring_spectrum_harmonics
         return mean_of_copies(self.ring_pooling.spectrum(copy_major, harmonics, reduction), batch)
 
@@ -632,11 +641,7 @@ class ForestLPR(nn.Module):
         weight = self.config.ring_spectrum
         if not weight or self.ring_pooling is None:
             return descriptor
-        harmonics = self.config.ring_spectrum_harmonics
-        # every heading copy and phase, like the pooled part
-        spectrum = mean_of_copies(
-            self.ring_pooling.spectrum(fused[:, 2:], harmonics, self.spectrum_reduction()), batch
-        )
+        spectrum = self._copies_spectra(fused[:, 2:], batch, self.spectrum_reduction())
         if self.config.ring_spectrum_dim:
             spectrum = self.project_spectrum(spectrum)
         return torch.cat(

@@ -401,12 +401,9 @@ def spectrum_head_checkpoint(
     val_sequences, val = features_of(val_datasets)
     val_pooled, val_spectra = torch.from_numpy(val.pooled), torch.from_numpy(val.spectra)
 
-    def token_spectra(tokens: Any, reduction: Any) -> Any:
-        return model.token_spectra(tokens, reduction)
-
     def spectra_of(tokens: np.ndarray, reduction: Any) -> Any:
         parts = [
-            token_spectra(torch.from_numpy(tokens[i : i + 256]).float(), reduction)
+            model.token_spectra(torch.from_numpy(tokens[i : i + 256]).float(), reduction)
             for i in range(0, len(tokens), 256)
         ]
         return torch.cat(parts)
@@ -425,7 +422,7 @@ def spectrum_head_checkpoint(
         settings,
         score,
         log,
-        token_spectra=token_spectra,
+        token_spectra=model.token_spectra,
         reduction=(pooling.weight.detach(), pooling.bias.detach()),
     )
     head_config = dataclasses.replace(
@@ -469,11 +466,10 @@ def main(argv: list[str] | None = None) -> int:
     for field in dataclasses.fields(HeadSettings):
         flag = '--' + field.name.replace('_', '-')
         if isinstance(field.default, bool):
-            parser.add_argument(flag, action='store_true', help=field.metadata['doc'])
-            continue
-        parser.add_argument(
-            flag, type=type(field.default), default=field.default, help=field.metadata['doc']
-        )
+            kind = {'action': argparse.BooleanOptionalAction}
+        else:
+            kind = {'type': type(field.default)}
+        parser.add_argument(flag, default=field.default, help=field.metadata['doc'], **kind)
     parser.add_argument('--time-window-s', type=float, default=30.0)
     parser.add_argument('--threads', type=int, default=0)
     parser.add_argument('--json', action='store_true', help='print the fit (with its curve)')
