@@ -57,7 +57,7 @@ model:
   pooling: rings
   gem_p: 3.0
   whitening: true
-  yaw_phases: 1
+  yaw_phases: 2
   canonical_yaw: 0
   heading_centre: true
   heading_shifts:

@@ -324,25 +324,34 @@ finetune() {
 }
 
 # The shipped weights since session 17: the session-12 weights (SPECTRUM_FROM, read from git
-# when unset) with a learned head on their ring spectra (forestlpr_ros.training.spectrum_head:
+# when unset), run with SPECTRUM_PHASES yaw phases (model.yaw_phases; 2 since session 18: each
+# heading copy also turned by half a polar sector, six passes) and a learned head on their
+# ring spectra (forestlpr_ros.training.spectrum_head:
 # 256 axes, w 0.7, supervised contrastive with same-world negatives > 8 m plus the
 # global-threshold loss (weight 1), the head's own reduction of the tokens learnt with it
 # (--learn-reduce), lr 1e-4, 3000 steps on frozen features of the 16 worlds of seeds 101-104,
 # the best validation step on the seed-211 worlds kept): $SPECTRUM_OUT/shipped.pt. Session
 # 16's head: the same without --learn-reduce and with --steps 4000; session 15's: also
 # --threshold-weight 0 --steps 3000. Measured 2026-12-18 on the 2-core AMX Xeon: 17 min for
-# the fit (the description of 6000 cached submaps with their tokens, 3 GB, included);
+# the fit (the description of 6000 cached submaps with their tokens, 3 GB, included; 39 min
+# with two phases, 6 GB of tokens, partly beside evaluations and benchmarks);
 # session 16's recipe 1 min 3 s there, 4 min 6 s on the 2-core AMD EPYC. The result is the
 # same to the last bit only on the same CPU kind (the fp32 kernels differ between them).
 SPECTRUM_FROM=${SPECTRUM_FROM:-}
 SPECTRUM_FROM_COMMIT=${SPECTRUM_FROM_COMMIT:-5577e03}
 SPECTRUM_SEEDS=${SPECTRUM_SEEDS:-"101 102 103 104"}
 SPECTRUM_OUT=${SPECTRUM_OUT:-$RUNS/spectrum_head}
+SPECTRUM_PHASES=${SPECTRUM_PHASES:-2}
 
 spectrum_head() {
   mkdir -p "$SPECTRUM_OUT"
   local start
   start=$(earlier_weights "$SPECTRUM_FROM" "$SPECTRUM_FROM_COMMIT" "$SPECTRUM_OUT/start.pt")
+  if [ "$SPECTRUM_PHASES" != 1 ]; then
+    $PY -m forestlpr_ros.training.settings --checkpoint "$start" \
+      --set "yaw_phases=$SPECTRUM_PHASES" --out "$SPECTRUM_OUT/start_phases.pt"
+    start="$SPECTRUM_OUT/start_phases.pt"
+  fi
   seed_worlds "$SPECTRUM_SEEDS" simulate
   validation_worlds
   $NICE $PY -m forestlpr_ros.training.spectrum_head --checkpoint "$start" "${WORLDS[@]}" \
