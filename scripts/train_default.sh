@@ -333,8 +333,8 @@ finetune() {
 # the best validation step on the seed-211 worlds kept): $SPECTRUM_OUT/shipped.pt. Session
 # 16's head: the same without --learn-reduce and with --steps 4000; session 15's: also
 # --threshold-weight 0 --steps 3000. Measured 2026-12-18 on the 2-core AMX Xeon: 17 min for
-# the fit (the description of 6000 cached submaps with their tokens, 3 GB, included; 39 min
-# with two phases, 6 GB of tokens, partly beside evaluations and benchmarks);
+# the fit (the description of 6000 cached submaps with their tokens, 3 GB, included); with
+# two phases (6 GB of tokens) 37 min, the shipped weights to the bit (session 18);
 # session 16's recipe 1 min 3 s there, 4 min 6 s on the 2-core AMD EPYC. The result is the
 # same to the last bit only on the same CPU kind (the fp32 kernels differ between them).
 SPECTRUM_FROM=${SPECTRUM_FROM:-}
