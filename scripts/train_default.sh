@@ -311,8 +311,12 @@ finetune() {
   start=$(earlier_weights "$FINETUNE_FROM" "$FINETUNE_FROM_COMMIT" "$FINETUNE_OUT/start.pt")
   seed_worlds "$FINETUNE_SEEDS" simulate
   validation_worlds
+  # the model settings of session 12's run pinned: the shipped config has since gained the
+  # spectrum head (session 15) and two yaw phases (session 18), which that run had not
   $FL train --config config/forestlpr.yaml --set model.depth=4 --set 'model.levels=[2,3,4]' \
     --set model.stem=polar --set model.pooling=rings --set model.whitening=true \
+    --set model.yaw_phases=1 --set model.ring_spectrum=0 --set model.ring_spectrum_dim=0 \
+    --set model.ring_spectrum_reduce=false \
     --set 'model.heading_shifts=[2.0]' "${WORLDS[@]}" --val-dataset "$DATA/val211" \
     --out "$FINETUNE_OUT" --cache-dir "$CACHE" --init-from "$start" \
     --stage1-steps "$FINETUNE_STEPS" --stage2-steps 0 --loss multi_similarity \
