@@ -138,7 +138,7 @@ def extract_features(
     names = {env: k for k, env in enumerate(sorted({s.env for s in sequences}))}
     for k, sequence in enumerate(sequences):
         if keep_tokens:
-            described, kept = _describe_with_tokens(model, sequence.slices, channels)
+            described, kept = _describe_array(model, sequence.slices, channels, keep_tokens=True)
             tokens.append(kept)
         elif turns is None:
             described = _describe_array(model, sequence.slices, channels)
@@ -157,26 +157,6 @@ def extract_features(
         [len(s) for s in sequences],
         np.concatenate(tokens) if keep_tokens else None,
     )
-
-
-def _describe_with_tokens(
-    model: Any, images: np.ndarray, channels: slice, batch_size: int = 16
-) -> tuple[np.ndarray, np.ndarray]:
-    """Cached images -> (N, D) unit descriptors and (N, Q, R * S, F) float16 tokens."""
-    import torch
-    import torch.nn.functional as F
-
-    from forestlpr_ros.training.data import decode_bev
-
-    described, tokens = [], []
-    model.eval()
-    with torch.no_grad():
-        for i in range(0, images.shape[0], batch_size):
-            batch = torch.from_numpy(decode_bev(images[i : i + batch_size, channels]))
-            descriptors, kept = model.forward_with_tokens(batch)
-            described.append(F.normalize(descriptors.float(), dim=-1).numpy())
-            tokens.append(kept.to(torch.float16).numpy())
-    return np.concatenate(described), np.concatenate(tokens)
 
 
 def concatenated(parts: list[Features]) -> Features:

@@ -734,22 +734,31 @@ def _describe_array(
     channels: slice,
     batch_size: int = 16,
     bf16: bool = False,
-) -> np.ndarray:
+    keep_tokens: bool = False,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Cached images (N, S + 1, G, G) uint8 or float16 (a memory map) -> (N, D) float32
-    descriptors of ``channels``, eval mode, a batch at a time."""
+    descriptors of ``channels``, eval mode, a batch at a time; with ``keep_tokens`` also
+    the (N, Q, R * S, F) float16 tokens their ring spectra read
+    (ForestLPR.forward_with_tokens), as a pair."""
     device = next(model.parameters()).device
     was_training = model.training
     model.eval()
     try:
-        out = []
+        out, tokens = [], []
         for i in range(0, images.shape[0], batch_size):
-            batch = decode_bev(images[i : i + batch_size, channels])
+            batch = torch.from_numpy(decode_bev(images[i : i + batch_size, channels])).to(device)
             with autocast(device, bf16):
-                descriptors = model(torch.from_numpy(batch).to(device))
+                if keep_tokens:
+                    descriptors, kept = model.forward_with_tokens(batch)
+                    tokens.append(kept.to(torch.float16).cpu().numpy())
+                else:
+                    descriptors = model(batch)
             descriptors = torch.nn.functional.normalize(descriptors.float(), dim=-1)
             out.append(descriptors.cpu().numpy())
     finally:
         model.train(was_training)
+    if keep_tokens:
+        return np.concatenate(out, axis=0), np.concatenate(tokens, axis=0)
     return np.concatenate(out, axis=0)
 
 
