@@ -55,7 +55,8 @@ def test_describe_matches_the_eager_model():
 def test_bf16_path_keeps_the_descriptor():
     reference = extractor('fp32')
     fast = extractor('bf16')
-    assert fast.precision == 'bf16' and fast.model.projection.weight.dtype == torch.bfloat16
+    assert fast.precision == 'bf16' and fast.model.trunk_dtype == torch.bfloat16
+    assert fast.model.projection.weight.dtype == torch.float32  # the head stays fp32
     stack = np.stack([synthetic_slices(5, 120, seed=s) for s in range(3)])
     a, b = reference.describe_batch(stack), fast.describe_batch(stack)
     np.testing.assert_allclose(np.linalg.norm(b, axis=1), 1.0, rtol=1e-5)

@@ -5,8 +5,11 @@ timm's fused scaled-dot-product attention and one thread per core, on the fastes
 path of the CPU it runs on, chosen at construction by measurement:
 
 ``fp32``      the model as trained (the peer every other path is checked against);
-``bf16``      a bfloat16 copy of the weights; tried only where oneDNN reports native bf16
-              (AMX or AVX512-BF16): there it is ~2x faster, elsewhere ~2x *slower*;
+``bf16``      the transformer trunk in bfloat16, the pooling and spectrum head after it in
+              fp32 (the head's sums and whitening in bf16 cost cosine: 0.953 for the
+              shipped six-pass weights, 0.9996 with the head in fp32); tried only where
+              oneDNN reports native bf16 (AMX or AVX512-BF16): there it is the fastest
+              path, elsewhere ~2x *slower* than fp32;
 ``int8``      dynamic int8 quantisation (per-channel weights) of the transformer blocks'
               qkv and MLP Linear layers (:func:`int8_layers`), activations quantised per
               call, after their input range was moved into the weights
@@ -145,7 +148,6 @@ class DescriptorExtractor:
                 else build_path(model, precision, grid=config.bev.grid_cells)
             )
         self.probe_cosine = self.path_cosines.get(self.precision, 1.0)
-        self.dtype = next(self.model.parameters()).dtype
         release_free_memory()
 
     def _probes(self) -> torch.Tensor:
@@ -169,7 +171,7 @@ class DescriptorExtractor:
             if path.endswith(FROZEN):
                 if eager not in candidates:  # the same numerics: refused already
                     continue
-                built = FrozenForShape(candidates[eager], _example_input(probes, eager))
+                built = FrozenForShape(candidates[eager], probes[:1])
             else:
                 built = build_path(model, path)
             with torch.inference_mode():  # one probe per call: the path the node runs
@@ -262,12 +264,6 @@ class FrozenForShape(torch.nn.Module):
 FREEZE_WARMUP_RUNS = 3
 
 
-def _example_input(probes: torch.Tensor, path: str) -> torch.Tensor:
-    """One probe, in the dtype ``path``'s model takes."""
-    single = probes[:1]
-    return single.to(torch.bfloat16) if path == 'bf16' else single
-
-
 def build_path(model: ForestLPR, path: str, grid: int | None = None) -> torch.nn.Module:
     """A copy of ``model`` for ``path`` (see the module docstring); ``model`` is untouched.
 
@@ -278,9 +274,11 @@ def build_path(model: ForestLPR, path: str, grid: int | None = None) -> torch.nn
         size = grid or model.config.image_size
         example = torch.zeros((1, model.num_slices, size, size))
         eager = build_path(model, eager_path)
-        return FrozenForShape(eager, _example_input(example, eager_path))
+        return FrozenForShape(eager, example)
     if path == 'bf16':
-        return copy.deepcopy(model).to(torch.bfloat16).eval()
+        trunk = copy.deepcopy(model).eval()
+        trunk.backbone.to(torch.bfloat16)
+        return trunk
     if path in ('int8', 'int8_mlp'):
         import warnings
 
@@ -395,8 +393,6 @@ def smooth_activations(
 
 def run_path(model: torch.nn.Module, path: str, slices: torch.Tensor) -> torch.Tensor:
     """Unit descriptors (B, D) float32 of ``slices`` (B, S, G, G) float32 on ``path``."""
-    if path.startswith('bf16'):
-        return F.normalize(model(slices.to(torch.bfloat16)).float(), dim=-1)
     if path == 'fp32':
         return model(slices)
     return F.normalize(model(slices), dim=-1)

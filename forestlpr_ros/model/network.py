@@ -537,6 +537,8 @@ class ForestLPR(nn.Module):
 
         Rows 0 and 1 are the [class] and [distillation] tokens, then the patches row-major.
         """
+        dtype = images.dtype
+        images = images.to(self.trunk_dtype)
         outputs = self.backbone.forward_intermediates(
             images,
             attn_mask=self._attention_bias(images),
@@ -547,7 +549,15 @@ class ForestLPR(nn.Module):
             output_fmt='NLC',
             intermediates_only=True,
         )
-        return torch.cat([torch.cat([prefix, patches], dim=1) for patches, prefix in outputs], -1)
+        tokens = [torch.cat([prefix, patches], dim=1) for patches, prefix in outputs]
+        return torch.cat(tokens, -1).to(dtype)
+
+    @property
+    def trunk_dtype(self) -> torch.dtype:
+        """The transformer's weight dtype: :meth:`tokens` runs it in that dtype and returns
+        its tokens in the images' (a bfloat16 trunk under an fp32 head, see
+        forestlpr_ros.model.inference)."""
+        return next(self.backbone.parameters()).dtype
 
     def _attention_bias(self, images: torch.Tensor) -> torch.Tensor | None:
         if self.azimuth_bias is None:
