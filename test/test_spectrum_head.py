@@ -242,6 +242,28 @@ def test_the_command_fits_a_head_into_a_checkpoint_that_whitening_keeps(tmp_path
     assert moved == (reduced.metadata['spectrum_head']['step'] > 0)
     with torch.no_grad():
         assert reduced.model(torch.rand(2, 5, 40, 40)).shape == (2, config.model.output_dim + 4)
+    # a later run continues from that head: its step 0 is the head it starts from
+    continued = tmp_path / 'continued.pt'
+    capsys.readouterr()
+    code = main(['--checkpoint', str(learnt), '--dataset', roots[0], '--dataset', roots[1],
+                 '--val-dataset', roots[1], '--out', str(continued), '--learn-reduce', '--lr',
+                 '1e-2', '--start-from-head', '--seed', '1', '--json', *common])  # fmt: skip
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    again = json.loads(captured.out)
+    best = reduced.metadata['spectrum_head']['validation']['score']
+    assert again['started_from_head'] and again['curve'][0]['score'] == pytest.approx(best)
+    assert again['validation']['score'] >= again['curve'][0]['score']
+    if again['step'] == 0:  # nothing better found: the head it started from, kept
+        assert torch.equal(load_checkpoint(continued).model.spectrum_projection,
+                           reduced.model.spectrum_projection)  # fmt: skip
+    # without the same reduction setting, or from a checkpoint without a head: refused
+    for checkpoint, flags in ((learnt, ['--no-learn-reduce']), (source, [])):
+        code = main(['--checkpoint', str(checkpoint), '--dataset', roots[0], '--dataset',
+                     roots[1], '--val-dataset', roots[1], '--out', str(tmp_path / 'x.pt'),
+                     '--start-from-head', *flags, *common])  # fmt: skip
+        assert code == 2 and '--start-from-head' in capsys.readouterr().err
+    assert not (tmp_path / 'x.pt').exists()
     gem = tmp_path / 'gem.pt'
     save_checkpoint(gem, build_model(TINY_MODEL, 5, seed=0), ForestLPRConfig(model=TINY_MODEL))
     refused = tmp_path / 'no.pt'

@@ -202,13 +202,16 @@ def fit_head(
     *,
     token_spectra: Callable[[Any, Any], Any] | None = None,
     reduction: tuple[Any, Any] | None = None,
+    start: tuple[Any, Any] | None = None,
 ) -> dict[str, Any]:
     """Train the map on ``train``; ``score(projection, bias, reduction)`` is the validation
     (its ``score`` picks the best map; ``reduction`` None unless learnt). Returns the best
     ``projection`` (dim, K), ``bias`` (dim,), ``reduction``, its ``step`` and
     ``validation``, and the ``curve``. With ``settings.learn_reduce`` the tokens' reduction
     (weight (E, F), bias (E,)) is learnt too, from ``reduction``; ``token_spectra(tokens,
-    reduction)`` gives the raw spectra of ``train.tokens`` rows (ForestLPR.token_spectra)."""
+    reduction)`` gives the raw spectra of ``train.tokens`` rows (ForestLPR.token_spectra).
+    ``start``: the (projection, bias) to continue from (an earlier fit's, with
+    ``reduction`` its reduction) instead of the spectra's principal axes."""
     import torch
 
     from forestlpr_ros.training.loss import supervised_contrastive_loss, threshold_loss
@@ -237,6 +240,14 @@ def fit_head(
         )
     projection = torch.nn.Parameter(axes[: settings.dim].float().clone())
     bias = torch.nn.Parameter(-(mean.float() @ projection.detach().T))
+    if start is not None:
+        if tuple(start[0].shape) != tuple(projection.shape):
+            raise BadDataset(
+                f'the head to start from has {tuple(start[0].shape)!r} axes, the fit '
+                f'{tuple(projection.shape)!r}'
+            )
+        projection = torch.nn.Parameter(start[0].detach().float().clone())
+        bias = torch.nn.Parameter(start[1].detach().float().clone())
     threshold = torch.nn.Parameter(torch.tensor(0.5))
     learnt = [projection, bias] + ([threshold] if settings.threshold_weight else [])
     reduce_state = None
@@ -344,9 +355,14 @@ def spectrum_head_checkpoint(
     threshold_m: float = 3.0,
     progress: bool = False,
     log: Callable[[str], None] = lambda _: None,
+    start_from_head: bool = False,
 ) -> dict[str, Any]:
     """Fit the head of ``checkpoint`` on ``datasets``, validated on ``val_datasets``; save
-    the result to ``out`` (atomically); returns what was fitted (also in its metadata)."""
+    the result to ``out`` (atomically); returns what was fitted (also in its metadata).
+
+    ``start_from_head``: continue from the head ``checkpoint`` already has (its axes and,
+    with ``learn_reduce``, its reduction; the optimiser starts afresh), so that a fit can
+    go on for more steps in a later run; step 0's validation is then that head's."""
     import torch
 
     from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
@@ -397,13 +413,18 @@ def spectrum_head_checkpoint(
         )
 
     pooling = model.ring_pooling.reduce
+    reduction = (pooling.weight.detach(), pooling.bias.detach())
+    start = None
+    if start_from_head:
+        start, reduction = _fitted_head(loaded.model, settings, reduction)
     fit = fit_head(
         train,
         settings,
         score,
         log,
         token_spectra=model.token_spectra,
-        reduction=(pooling.weight.detach(), pooling.bias.detach()),
+        reduction=reduction,
+        start=start,
     )
     head_config = dataclasses.replace(
         config.model,
@@ -421,6 +442,7 @@ def spectrum_head_checkpoint(
     fitted = {
         'source': str(checkpoint),
         'source_digest': loaded.weights_digest,
+        'started_from_head': bool(start_from_head),
         'submaps': int(sum(len(s) for s in train_sequences)),
         'descriptors': int(len(train.pooled)),
         'worlds': int(len(np.unique(train.worlds))),
@@ -434,6 +456,29 @@ def spectrum_head_checkpoint(
     metadata['spectrum_head'] = fitted
     save_checkpoint(out, result, dataclasses.replace(config, model=head_config), metadata)
     return fitted
+
+
+def _fitted_head(
+    model: Any, settings: HeadSettings, reduction: tuple[Any, Any]
+) -> tuple[tuple[Any, Any], tuple[Any, Any]]:
+    """(projection, bias) and the reduction of the head ``model`` carries, to continue a
+    fit of the same shape from (BadDataset where it has none or another one)."""
+    config = model.config
+    if not config.ring_spectrum_dim or config.ring_spectrum_dim != settings.dim:
+        raise BadDataset(
+            f'--start-from-head: the checkpoint has no head of {settings.dim!r} axes '
+            f'(model.ring_spectrum_dim {config.ring_spectrum_dim!r})'
+        )
+    if config.ring_spectrum_reduce != settings.learn_reduce:
+        raise BadDataset(
+            '--start-from-head: the checkpoint head '
+            + ('learnt' if config.ring_spectrum_reduce else 'did not learn')
+            + ' its reduction; pass the same --learn-reduce setting'
+        )
+    head = (model.spectrum_projection, model.spectrum_bias)
+    if config.ring_spectrum_reduce:
+        reduction = (model.spectrum_reduce_weight.detach(), model.spectrum_reduce_bias.detach())
+    return head, reduction
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -453,6 +498,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--time-window-s', type=float, default=30.0)
     parser.add_argument('--threads', type=int, default=0)
     parser.add_argument('--json', action='store_true', help='print the fit (with its curve)')
+    parser.add_argument(
+        '--start-from-head',
+        action='store_true',
+        help="continue from the checkpoint's own head (a longer fit in a later run)",
+    )
     args = parser.parse_args(argv)
     if args.threads > 0:
         import torch
@@ -472,6 +522,7 @@ def main(argv: list[str] | None = None) -> int:
             time_window_s=args.time_window_s,
             progress=sys.stderr.isatty(),
             log=lambda line: print(line, file=sys.stderr, flush=True),
+            start_from_head=args.start_from_head,
         )
     except ForestLPRError as err:
         print(f'error: {err}', file=sys.stderr)
