@@ -214,7 +214,7 @@ def test_reranking_puts_the_place_that_lines_up_first(clouds, extractor):
     chosen = detector._verification_candidates(matches[0], matches, query.geometry)
     assert [m.id for m, _ in chosen] == [1]
     scores, yaws = detector.verifier.rerank(
-        query.geometry, [detector._rerank_image(0), detector._rerank_image(1)]
+        query.geometry, [detector._rerank_target(0), detector._rerank_target(1)]
     )
     assert scores[1] > scores[0] + 0.1
     assert abs(np.angle(np.exp(1j * (yaws[1] - 0.25)))) < np.radians(10)  # the revisit's turn

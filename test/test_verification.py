@@ -94,6 +94,27 @@ def test_recovers_a_known_transform_between_two_submaps(world, verifier, xy, yaw
     assert set(result.timings_ms) >= {'bev_ms', 'icp_ms', 'quality_ms', 'total_ms'}
 
 
+def test_cached_rerank_targets_score_exactly_as_the_images_they_come_from(world):
+    """A candidate's re-ranking target (its spectrum, transformed once and kept) gives the
+    very scores and yaws of transforming its image with every query."""
+    verifier = GeometricVerifier(VerificationConfig())
+    geometries = [
+        verifier.prepare(*world.submap((x, 0.0), yaw, seed=seed)[:3])
+        for seed, x, yaw in ((1, 0.0, 0.0), (2, 1.5, 0.4), (3, -2.0, 2.0), (4, 9.0, -1.0))
+    ]
+    query, candidates = geometries[0], geometries[1:]
+    config = verifier.config
+    angles, max_shift, spectra = verifier._rerank_spectra(query)
+    images = np.stack([verifier._image(g, config.rerank_cell) for g in candidates])
+    expected, angle_index, _ = _best_correlations(
+        spectra, images, max_shift, config.highpass_m / config.rerank_cell, verifier.workers
+    )
+    scores, yaws = verifier.rerank(query, [verifier.rerank_target(g) for g in candidates])
+    np.testing.assert_array_equal(scores, expected)
+    np.testing.assert_array_equal(yaws, angles[angle_index])
+    assert verifier.rerank(query, [])[0].shape == (0,)
+
+
 def test_the_reranking_yaw_leads_the_verification_to_the_same_pose(world):
     """With the re-ranking's yaw only the fine search runs: the same pose as the whole
     search within a centimetre, and a wrong hint cannot make a place of another."""
@@ -102,7 +123,7 @@ def test_the_reranking_yaw_leads_the_verification_to_the_same_pose(world):
     query_band, query_h, query_ground, query_pose = world.submap((2.0, -1.0), 2.2, seed=2)
     match = verifier.prepare(match_band, match_h, match_ground)
     query = verifier.prepare(query_band, query_h, query_ground)
-    (score,), (yaw,) = verifier.rerank(query, [verifier.rerank_image(match)])
+    (score,), (yaw,) = verifier.rerank(query, [verifier.rerank_target(match)])
     full = verifier.verify(query, match)
     hinted = verifier.verify(query, match, yaw_hint=yaw)
     truth = np.linalg.inv(match_pose) @ query_pose

@@ -55,7 +55,7 @@ from forestlpr_ros.loop_closure.verification import (
 logger = logging.getLogger(__name__)
 
 _GEOMETRY_CACHE = 64
-#: Re-ranking images kept (a few KB each): the newest entries are the likely candidates.
+#: Re-ranking targets kept (~21 kB each): the newest entries are the likely candidates.
 _RERANK_CACHE = 4096
 
 
@@ -132,7 +132,7 @@ class LoopClosureDetector:
         self._database = PlaceDatabase(self.dim, self.identity, config.database)
         self.run_id = 0
         self._geometries: OrderedDict[int, SubmapGeometry] = OrderedDict()
-        self._rerank_images: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._rerank_targets: OrderedDict[int, tuple[np.ndarray, float]] = OrderedDict()
         self.last_timings_ms: dict[str, float] = {}
         self.last_decision: PolicyDecision | None = None
         self.last_verification: VerificationResult | None = None
@@ -200,7 +200,7 @@ class LoopClosureDetector:
         self.run_id = 0
         self.policy.reset()
         self._geometries.clear()
-        self._rerank_images.clear()
+        self._rerank_targets.clear()
         self.last_timings_ms = {}
         self.last_decision = None
         self.last_verification = None
@@ -229,7 +229,7 @@ class LoopClosureDetector:
         self.run_id = max(database.run_ids, default=-1) + 1
         self.policy.reset()
         self._geometries.clear()
-        self._rerank_images.clear()
+        self._rerank_targets.clear()
         return database
 
     # -- processing -----------------------------------------------------------------------
@@ -362,12 +362,12 @@ class LoopClosureDetector:
         ordered = [best, *[m for m in matches if m.id != best.id and m.distance < threshold]]
         if geometry is not None and config.rerank_top_k > 1 and len(ordered) > 1:
             pool = ordered[: config.rerank_top_k]
-            images = [self._rerank_image(m.id) for m in pool]
-            usable = [i for i, image in enumerate(images) if image is not None]
+            targets = [self._rerank_target(m.id) for m in pool]
+            usable = [i for i, target in enumerate(targets) if target is not None]
             scores = np.full(len(pool), -1.0)
             yaws = np.zeros(len(pool))
             scores[usable], yaws[usable] = self.verifier.rerank(
-                geometry, [images[i] for i in usable]
+                geometry, [targets[i] for i in usable]
             )
             order = np.argsort(-scores, kind='stable')
             order = order[scores[order] >= config.rerank_min_correlation]
@@ -377,11 +377,11 @@ class LoopClosureDetector:
             ]
         return [(match, None) for match in ordered[: config.candidates]]
 
-    def _rerank_image(self, entry_id: int) -> np.ndarray | None:
-        """The entry's re-ranking image (cached; rebuilt from the stored geometry)."""
-        cached = self._rerank_images.get(entry_id)
+    def _rerank_target(self, entry_id: int) -> tuple[np.ndarray, float] | None:
+        """The entry's re-ranking target (cached; rebuilt from the stored geometry)."""
+        cached = self._rerank_targets.get(entry_id)
         if cached is not None:
-            self._rerank_images.move_to_end(entry_id)
+            self._rerank_targets.move_to_end(entry_id)
             return cached
         geometry = self._geometries.get(entry_id)
         if geometry is None:
@@ -389,11 +389,11 @@ class LoopClosureDetector:
             if points is None or points.shape[1] != 4:
                 return None
             geometry = SubmapGeometry.from_array(points)
-        image = self.verifier.rerank_image(geometry)
-        self._rerank_images[entry_id] = image
-        while len(self._rerank_images) > _RERANK_CACHE:
-            self._rerank_images.popitem(last=False)
-        return image
+        target = self.verifier.rerank_target(geometry)
+        self._rerank_targets[entry_id] = target
+        while len(self._rerank_targets) > _RERANK_CACHE:
+            self._rerank_targets.popitem(last=False)
+        return target
 
     def _check_stamp(self, stamp_ns: int) -> None:
         last = self._database.last_stamp_ns(self.run_id)

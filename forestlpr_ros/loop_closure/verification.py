@@ -288,14 +288,14 @@ def _correlate(
 
 def _best_correlations(
     rotated: np.ndarray | tuple[np.ndarray, np.ndarray],
-    targets: np.ndarray,
+    targets: np.ndarray | tuple[np.ndarray, np.ndarray],
     max_shift: int,
     sigma_cells: float = 0.0,
     workers: int = 1,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """max over angles and shifts |s_i| <= max_shift of the normalised correlation of the
     rotated query images (A,n,n) (or their :func:`_spectra` at :func:`_correlation_length`)
-    with each target (K,n,n), all high-passed by
+    with each target (K,n,n) (or their unconjugated :func:`_spectra`), all high-passed by
     ``sigma_cells``: scores (K,) in [-1, 1], and where each is: the angle's index (K,) int
     and the shift (K,2) int in cells (the convention of :func:`_correlate`). The query
     spectra are computed once for all targets, and only the (2 max_shift + 1)^2 shifts
@@ -308,19 +308,25 @@ def _best_correlations(
     these small products down)."""
     import torch
 
-    length = _correlation_length(targets.shape[1], max_shift)
+    if isinstance(targets, tuple):
+        spectrum_t, t_norms = targets
+        length = spectrum_t.shape[1]
+    else:
+        length = _correlation_length(targets.shape[1], max_shift)
+        spectrum_t, t_norms = _spectra(
+            targets, length, sigma_cells, conjugate=False, workers=workers
+        )
     if not isinstance(rotated, tuple):
         rotated = _spectra(rotated, length, sigma_cells, workers=workers)
     spectrum_q, q_norms = rotated
     count = len(spectrum_q)
-    spectrum_t, t_norms = _spectra(targets, length, sigma_cells, conjugate=False, workers=workers)
     rows, columns = (torch.from_numpy(m) for m in _shift_bases(length, max_shift))
     half = length // 2 + 1
     width = rows.shape[0]
     # (L, A, M): the frequency row first, so one product per target covers every angle
     by_row = torch.from_numpy(np.ascontiguousarray(spectrum_q.transpose(1, 0, 2)))
     target_spectra = torch.from_numpy(np.ascontiguousarray(spectrum_t))
-    windows = np.empty((len(targets), width, count, width), np.float32)
+    windows = np.empty((len(spectrum_t), width, count, width), np.float32)
 
     def correlate(start: int, stop: int) -> None:
         for k in range(start, stop):
@@ -328,13 +334,13 @@ def _best_correlations(
             window = ((rows @ product).reshape(-1, half) @ columns).real  # (W*A, W)
             windows[k] = window.reshape(width, count, width).numpy()
 
-    parts = 1 if torch.get_num_threads() > 1 else (workers if workers > 0 else len(targets))
-    run_in_parts(correlate, len(targets), parts)
+    parts = 1 if torch.get_num_threads() > 1 else (workers if workers > 0 else len(spectrum_t))
+    run_in_parts(correlate, len(spectrum_t), parts)
     norms = q_norms[None, :] * t_norms[:, None]  # (K, A)
     windows /= np.maximum(norms, 1e-12)[:, None, :, None].astype(np.float32)
-    flat = windows.reshape(len(targets), -1)
+    flat = windows.reshape(len(spectrum_t), -1)
     best = flat.argmax(axis=1)
-    scores = flat[np.arange(len(targets)), best].astype(np.float64)
+    scores = flat[np.arange(len(spectrum_t)), best].astype(np.float64)
     si, angle_index, sj = np.unravel_index(best, windows.shape[1:])
     shift = np.stack([si - max_shift, sj - max_shift], axis=1).astype(np.int64)
     return scores, angle_index.astype(np.int64), shift
@@ -539,27 +545,35 @@ class GeometricVerifier:
 
     # -- re-ranking ----------------------------------------------------------------------
 
-    def rerank_image(self, geometry: SubmapGeometry) -> np.ndarray:
-        """(n,n) unrotated band image at ``rerank_cell`` metres: what :meth:`rerank`
-        compares a query with (small; callers may keep it beside the stored geometry)."""
-        return self._image(geometry, self.config.rerank_cell)
+    def rerank_target(self, geometry: SubmapGeometry) -> tuple[np.ndarray, float]:
+        """What :meth:`rerank` compares a query with: the high-passed spectrum (L, L//2+1)
+        complex64 of the unrotated band image at ``rerank_cell`` metres, at the
+        re-ranking's correlation length, and its norm. Small (~21 kB): callers keep it
+        beside the stored geometry, so that each entry is transformed once, not once per
+        query it is a candidate of."""
+        config = self.config
+        cell = config.rerank_cell
+        image = self._image(geometry, cell)
+        length = _correlation_length(image.shape[0], int(np.ceil(config.rerank_max_shift / cell)))
+        spectra, norms = _spectra(image[None], length, config.highpass_m / cell, conjugate=False)
+        return spectra[0], float(norms[0])
 
     def rerank(
-        self, query: SubmapGeometry, images: Sequence[np.ndarray]
+        self, query: SubmapGeometry, targets: Sequence[tuple[np.ndarray, float]]
     ) -> tuple[np.ndarray, np.ndarray]:
         """(K,) best normalised correlation of ``query``'s band image, rotated through
         ``rerank_yaw_steps`` angles and shifted up to ``rerank_max_shift`` m, with each of
-        the candidates' :meth:`rerank_image` s, and (K,) the yaw (rad) of each best: the
+        the candidates' :meth:`rerank_target` s, and (K,) the yaw (rad) of each best: the
         verification's first stage at a coarse cell, a revisit's offset and without
         refinement, cheap enough for the top K; the yaw is :meth:`verify`'s ``yaw_hint``."""
-        if not len(images):
+        if not len(targets):
             return np.zeros(0), np.zeros(0)
         config = self.config
         angles, max_shift, spectra = self._rerank_spectra(query)
+        stacked = (np.stack([t[0] for t in targets]), np.array([t[1] for t in targets]))
         scores, angle_index, _ = _best_correlations(
-            spectra, np.stack(images), max_shift, config.highpass_m / config.rerank_cell,
-            self.workers,
-        )  # fmt: skip
+            spectra, stacked, max_shift, config.highpass_m / config.rerank_cell, self.workers
+        )
         return scores, angles[angle_index]
 
     def _rerank_spectra(
