@@ -9,8 +9,9 @@ first yields a loop closure: its arrival is the *result*, and the latency is the
 ``publish()`` to its arrival, through conversion, queue, preprocessing (CSF), BEV, model,
 search and verification.
 
-- latency: one submap at a time (the next is published when the previous result arrived),
-  the first ``--warmup`` results discarded; p50 / p95 in ms.
+- latency: one submap at a time (the next is published when the previous result arrived
+  and the peer below has had the same submap), the first ``--warmup`` results discarded;
+  p50 / p95 in ms.
 - sustained: ``--burst`` submaps published back to back at ``--burst-rate`` Hz (faster than
   the node can go, so its queue fills and drops the oldest); results per second from the
   first publish to the last result.
@@ -22,9 +23,11 @@ The database is not empty: ``--database-size`` other forest-like submaps (distin
 stamps before the first place) are described in this process with the same checkpoint and
 loaded by the node, as a robot's map of hundreds of places would be. The peer a user would
 pick instead, MapClosures (the PyPI library), gets the same submaps in the same order: the
-``--database-size`` earlier ones, the first place and the timed revisits, one at a time
-after the node has stopped (so the two never share the cores); ``mapclosures_ms_p50`` is
-the median of its per-revisit call.
+``--database-size`` earlier ones, then the first place and each timed revisit right after
+the node's result for it has come back, while the node waits for the next (so the two
+never share the cores, and both are timed in the same minutes: a shared machine's speed
+drifts by up to 30 % within the hour); ``mapclosures_ms_p50`` is the median of its
+per-revisit call.
 """
 
 from __future__ import annotations
@@ -46,6 +49,8 @@ from forestlpr_ros.io.stamps import NS_PER_S
 DEFAULT_DOMAIN_ID = 68
 BASE_STAMP_NS = 1_700_000_000 * NS_PER_S
 STAMP_STEP_NS = 10 * NS_PER_S
+#: Pause before the peer's call: the node logs and stores its submap after the result.
+PEER_SETTLE_S = 0.05
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -112,7 +117,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         database_dir = log_path.parent / 'earlier_map'
         _build_earlier_map(database_dir, database_size, args, peer)
         parameters['node.database_path'] = str(database_dir)
-    sent: list[np.ndarray] = []
+    peer_ms: list[float] = []
 
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=args.domain_id)
@@ -139,18 +144,34 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     published: dict[int, float] = {}
     counter = [0]
 
-    def publish() -> int:
+    def publish(keep: bool = False) -> int:
         k = counter[0]
         counter[0] += 1
         stamp_ns = BASE_STAMP_NS + k * STAMP_STEP_NS
         jitter = rng.normal(0.0, 0.01, base.shape).astype(np.float32)
         cloud = base + jitter
         msg = numpy_to_pointcloud2(cloud, stamp_ns=stamp_ns)
-        if len(sent) <= args.warmup + args.submaps:
-            sent.append(cloud)  # the first place and the timed revisits, for the peer
         published[stamp_ns] = time.monotonic()
         publisher.publish(msg)
+        if keep:  # for the peer's call after the node's result
+            clouds[stamp_ns] = cloud
         return stamp_ns
+
+    clouds: dict[int, np.ndarray] = {}
+    peer_calls = [0]
+
+    def peer_call(stamp_ns: int, timed: bool) -> None:
+        """The peer's call on the submap of ``stamp_ns`` (timed or not), the node idle."""
+        cloud = clouds.pop(stamp_ns)
+        if peer is None:
+            return
+        time.sleep(PEER_SETTLE_S)  # the node's bookkeeping after its result
+        start = time.perf_counter()
+        peer.add_and_match(database_size + peer_calls[0], cloud)
+        elapsed = (time.perf_counter() - start) * 1e3
+        peer_calls[0] += 1
+        if timed:
+            peer_ms.append(elapsed)
 
     def wait_result(stamp_ns: int, timeout_s: float) -> float | None:
         deadline = time.monotonic() + timeout_s
@@ -177,15 +198,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     )
                 time.sleep(0.02)
             startup_s = time.monotonic() - started
-            publish()  # the first place: no closure, fills the database
+            first = publish(keep=True)  # the first place: no closure, fills the database
             time.sleep(3.0)
+            peer_call(first, timed=False)
             for k in range(args.warmup + args.submaps):
-                stamp = publish()
+                stamp = publish(keep=True)
                 got = wait_result(stamp, args.timeout)
                 if got is None:
                     missed += 1
                 elif k >= args.warmup:
                     latencies.append((got - published[stamp]) * 1e3)
+                peer_call(stamp, timed=got is not None and k >= args.warmup)
             # sustained: flood, then wait for the queue to drain
             burst_start = time.monotonic()
             burst_stamps = []
@@ -218,7 +241,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         raise ForestLPRError(
             f'no loop closure came back from lpr_node; see its log {str(log_path)!r}'
         )
-    mapclosures_ms = _time_peer(peer, database_size, sent, args.warmup)
+    mapclosures_ms = float(np.median(peer_ms)) if peer_ms else None
     p50 = float(np.percentile(latencies, 50))
     return {
         'latency_ms_p50': round(p50, 1),
@@ -267,19 +290,6 @@ def _build_earlier_map(directory: Path, size: int, args: argparse.Namespace, pee
         if peer is not None:
             peer.add_and_match(k, cloud)
     detector.save_database(directory)
-
-
-def _time_peer(peer, first_id: int, clouds: list[np.ndarray], warmup: int) -> float | None:
-    """Median ms of the peer's call on the timed revisits (after the first place)."""
-    if peer is None or len(clouds) < 2:
-        return None
-    times = []
-    for k, cloud in enumerate(clouds):
-        start = time.perf_counter()
-        peer.add_and_match(first_id + k, cloud)
-        if k > warmup:
-            times.append((time.perf_counter() - start) * 1e3)
-    return float(np.median(times)) if times else None
 
 
 def _logged_path(log: str) -> str | None:
