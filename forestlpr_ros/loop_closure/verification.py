@@ -553,10 +553,16 @@ class GeometricVerifier:
         query it is a candidate of."""
         config = self.config
         cell = config.rerank_cell
-        image = self._image(geometry, cell)
-        length = _correlation_length(image.shape[0], int(np.ceil(config.rerank_max_shift / cell)))
-        spectra, norms = _spectra(image[None], length, config.highpass_m / cell, conjugate=False)
-        return spectra[0], float(norms[0])
+        key = ('rerank_target', cell, config.rerank_max_shift, config.highpass_m)
+        if key not in geometry._cache:
+            image = self._image(geometry, cell)
+            max_shift = int(np.ceil(config.rerank_max_shift / cell))
+            length = _correlation_length(image.shape[0], max_shift)
+            spectra, norms = _spectra(
+                image[None], length, config.highpass_m / cell, conjugate=False
+            )
+            geometry._cache[key] = (spectra[0], float(norms[0]))
+        return geometry._cache[key]
 
     def rerank(
         self, query: SubmapGeometry, targets: Sequence[tuple[np.ndarray, float]]
@@ -596,10 +602,16 @@ class GeometricVerifier:
 
     def prepare_query(self, query: SubmapGeometry) -> None:
         """Build now what verifying ``query`` needs whichever its candidates turn out to be
-        (its neighbour grid, its rotated re-ranking spectra): the detector does it beside
+        (its neighbour grid, its rotated re-ranking spectra, its band cells at the BEV
+        resolution for the refinement) and what it needs later as a candidate (its
+        re-ranking target, image and ICP and fitness samples): the detector does it beside
         the descriptor, before the database search tells it the candidates."""
         self._tree(query)
         self._rerank_spectra(query)
+        self._image(query, self.bev.resolution)
+        self.rerank_target(query)
+        self._icp_source(query)
+        self._fitness_sample(query)
 
     @staticmethod
     def release_query(query: SubmapGeometry) -> None:
