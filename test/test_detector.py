@@ -201,6 +201,20 @@ def test_a_new_run_takes_stamps_that_start_over_and_closures_name_both_runs(clou
     assert detector.start_run() == 2  # an empty run still counts up, never reuses an id
 
 
+def test_live_reranking_settings_rebuild_the_kept_targets(clouds, extractor):
+    """The kept re-ranking targets follow a live change of the re-ranking's settings (their
+    spectra's size does): the next revisit is re-ranked and verified as before."""
+    config = make_config(**{'verification.rerank_top_k': 10})
+    detector = LoopClosureDetector(config, extractor=extractor)
+    detector.process(clouds['other'], 0)
+    detector.process(clouds['place'], 1 * SECOND)
+    assert detector.process(clouds['revisit'], 2 * SECOND)
+    before = detector._rerank_target(1)[0].shape
+    detector.update_config(with_overrides(config, {'verification.rerank_max_shift': 20.0}))
+    (closure,) = detector.process(clouds['revisit'], 3 * SECOND)
+    assert closure.match_id in (1, 2) and detector._rerank_target(1)[0].shape != before
+
+
 def test_reranking_puts_the_place_that_lines_up_first(clouds, extractor):
     from forestlpr_ros.database.place_db import Match
 

@@ -183,6 +183,8 @@ class LoopClosureDetector:
         )
         if fixed:
             raise BadConfig(f'{fixed[0]!r} is fixed once the detector is built')
+        if config.verification != self.config.verification:
+            self._rerank_targets.clear()  # their spectra follow the re-ranking's settings
         self.config = config
         self.policy.config = config.policy
         self.verifier.config = config.verification
