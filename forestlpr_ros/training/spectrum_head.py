@@ -374,6 +374,7 @@ def spectrum_head_checkpoint(
     config = loaded.config
     if config.model.pooling != 'rings':
         raise BadDataset("the spectrum head needs a model with pooling 'rings'")
+    start = _fitted_head(loaded.model, settings) if start_from_head else None
     base = cache_config(config)
     channels = checkpoint_channels(config, base)
     model = rebuilt(loaded.model, describing_config(config.model), config.bev.num_slices)
@@ -414,9 +415,8 @@ def spectrum_head_checkpoint(
 
     pooling = model.ring_pooling.reduce
     reduction = (pooling.weight.detach(), pooling.bias.detach())
-    start = None
-    if start_from_head:
-        start, reduction = _fitted_head(loaded.model, settings, reduction)
+    if start is not None and start[2] is not None:
+        reduction = start[2]
     fit = fit_head(
         train,
         settings,
@@ -424,7 +424,7 @@ def spectrum_head_checkpoint(
         log,
         token_spectra=model.token_spectra,
         reduction=reduction,
-        start=start,
+        start=None if start is None else start[:2],
     )
     head_config = dataclasses.replace(
         config.model,
@@ -458,11 +458,10 @@ def spectrum_head_checkpoint(
     return fitted
 
 
-def _fitted_head(
-    model: Any, settings: HeadSettings, reduction: tuple[Any, Any]
-) -> tuple[tuple[Any, Any], tuple[Any, Any]]:
-    """(projection, bias) and the reduction of the head ``model`` carries, to continue a
-    fit of the same shape from (BadDataset where it has none or another one)."""
+def _fitted_head(model: Any, settings: HeadSettings) -> tuple[Any, Any, tuple[Any, Any] | None]:
+    """(projection, bias, its reduction or None) of the head ``model`` carries, to continue
+    a fit of the same shape from; checked before the slow describing (BadDataset where it
+    has none or another one)."""
     config = model.config
     if not config.ring_spectrum_dim or config.ring_spectrum_dim != settings.dim:
         raise BadDataset(
@@ -475,10 +474,10 @@ def _fitted_head(
             + ('learnt' if config.ring_spectrum_reduce else 'did not learn')
             + ' its reduction; pass the same --learn-reduce setting'
         )
-    head = (model.spectrum_projection, model.spectrum_bias)
+    reduction = None
     if config.ring_spectrum_reduce:
         reduction = (model.spectrum_reduce_weight.detach(), model.spectrum_reduce_bias.detach())
-    return head, reduction
+    return model.spectrum_projection.detach(), model.spectrum_bias.detach(), reduction
 
 
 def main(argv: list[str] | None = None) -> int:
