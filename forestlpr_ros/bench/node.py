@@ -117,7 +117,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         database_dir = log_path.parent / 'earlier_map'
         _build_earlier_map(database_dir, database_size, args, peer)
         parameters['node.database_path'] = str(database_dir)
-    peer_ms: list[float] = []
 
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=args.domain_id)
@@ -143,6 +142,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     publisher = node.create_publisher(PointCloud2, 'submap', qos.player_qos('reliable', 5))
     published: dict[int, float] = {}
     counter = [0]
+    clouds: dict[int, tuple[int, np.ndarray]] = {}  # stamp -> (index, cloud) for the peer
+    peer_ms: list[float] = []
 
     def publish(keep: bool = False) -> int:
         k = counter[0]
@@ -153,25 +154,20 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         msg = numpy_to_pointcloud2(cloud, stamp_ns=stamp_ns)
         published[stamp_ns] = time.monotonic()
         publisher.publish(msg)
-        if keep:  # for the peer's call after the node's result
-            clouds[stamp_ns] = cloud
+        if keep and peer is not None:  # for the peer's call after the node's result
+            clouds[stamp_ns] = (k, cloud)
         return stamp_ns
-
-    clouds: dict[int, np.ndarray] = {}
-    peer_calls = [0]
 
     def peer_call(stamp_ns: int, timed: bool) -> None:
         """The peer's call on the submap of ``stamp_ns`` (timed or not), the node idle."""
-        cloud = clouds.pop(stamp_ns)
         if peer is None:
             return
+        index, cloud = clouds.pop(stamp_ns)
         time.sleep(PEER_SETTLE_S)  # the node's bookkeeping after its result
         start = time.perf_counter()
-        peer.add_and_match(database_size + peer_calls[0], cloud)
-        elapsed = (time.perf_counter() - start) * 1e3
-        peer_calls[0] += 1
+        peer.add_and_match(database_size + index, cloud)
         if timed:
-            peer_ms.append(elapsed)
+            peer_ms.append((time.perf_counter() - start) * 1e3)
 
     def wait_result(stamp_ns: int, timeout_s: float) -> float | None:
         deadline = time.monotonic() + timeout_s

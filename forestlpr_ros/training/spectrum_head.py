@@ -232,19 +232,20 @@ def fit_head(
     rng = np.random.default_rng(settings.seed)
     spectra = torch.from_numpy(train.spectra)
     pooled = torch.from_numpy(train.pooled)
-    mean = spectra.double().mean(dim=0)
-    _, _, axes = torch.linalg.svd(spectra.double() - mean, full_matrices=False)
-    if settings.dim > axes.shape[0]:
-        raise BadDataset(
-            f'dim {settings.dim!r} exceeds the {axes.shape[0]!r} principal axes of the spectra'
-        )
-    projection = torch.nn.Parameter(axes[: settings.dim].float().clone())
-    bias = torch.nn.Parameter(-(mean.float() @ projection.detach().T))
-    if start is not None:
-        if tuple(start[0].shape) != tuple(projection.shape):
+    if start is None:
+        mean = spectra.double().mean(dim=0)
+        _, _, axes = torch.linalg.svd(spectra.double() - mean, full_matrices=False)
+        if settings.dim > axes.shape[0]:
             raise BadDataset(
-                f'the head to start from has {tuple(start[0].shape)!r} axes, the fit '
-                f'{tuple(projection.shape)!r}'
+                f'dim {settings.dim!r} exceeds the {axes.shape[0]!r} principal axes of the spectra'
+            )
+        projection = torch.nn.Parameter(axes[: settings.dim].float().clone())
+        bias = torch.nn.Parameter(-(mean.float() @ projection.detach().T))
+    else:
+        wanted = (settings.dim, spectra.shape[1])
+        if tuple(start[0].shape) != wanted:
+            raise BadDataset(
+                f'the head to start from has {tuple(start[0].shape)!r} axes, the fit {wanted!r}'
             )
         projection = torch.nn.Parameter(start[0].detach().float().clone())
         bias = torch.nn.Parameter(start[1].detach().float().clone())
