@@ -44,7 +44,7 @@ from forestlpr_ros.config import (
 from forestlpr_ros.database.place_db import Match, PlaceDatabase
 from forestlpr_ros.errors import BadConfig, BadDatabase, BadPointCloud
 from forestlpr_ros.loop_closure.policy import CandidatePolicy, PolicyDecision
-from forestlpr_ros.loop_closure.types import LoopClosure
+from forestlpr_ros.loop_closure.types import VERIFY_PARTS, LoopClosure
 from forestlpr_ros.loop_closure.verification import (
     YAW_HINT_MIN_CORRELATION,
     GeometricVerifier,
@@ -296,6 +296,7 @@ class LoopClosureDetector:
         self, prepared: PreparedSubmap, stamp_ns: int, pose: np.ndarray | None
     ) -> list[LoopClosure]:
         timings = dict.fromkeys(('preprocess', 'bev', 'model', 'search', 'rerank', 'verify'), 0.0)
+        timings.update(dict.fromkeys(VERIFY_PARTS, 0.0))
         timings.update(prepared.timings_ms)
         start = tick = time.perf_counter()
 
@@ -327,6 +328,7 @@ class LoopClosureDetector:
                         )
                         continue
                     verification = self.verifier.verify(geometry, stored, yaw_hint=yaw_hint)
+                    _add_verify_parts(timings, verification.timings_ms)
                     if verification.accepted:
                         closures.append(
                             _closure(query_id, stamp_ns, self.run_id, candidate, verification)
@@ -441,6 +443,13 @@ class LoopClosureDetector:
         self._geometries.move_to_end(entry_id)
         while len(self._geometries) > _GEOMETRY_CACHE:
             self._geometries.popitem(last=False)
+
+
+def _add_verify_parts(timings: dict[str, float], parts: dict[str, float]) -> None:
+    bev, icp = parts.get('bev_ms', 0.0), parts.get('icp_ms', 0.0)
+    timings['verify_bev'] += bev
+    timings['verify_icp'] += icp
+    timings['verify_checks'] += max(0.0, parts.get('total_ms', bev + icp) - bev - icp)
 
 
 def _closure(

@@ -176,3 +176,9 @@ class LoopClosure:
             'query_run_id': int(self.query_run_id),
             'match_run_id': int(self.match_run_id),
         }
+
+
+#: The verification's own parts in ``last_timings_ms``, summed over the candidates verified:
+#: the BEV alignment (yaw and shift), the registration, and the checks after it (fitness,
+#: covariance, fitness-peak contrast).
+VERIFY_PARTS = ('verify_bev', 'verify_icp', 'verify_checks')

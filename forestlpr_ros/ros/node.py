@@ -68,6 +68,7 @@ from forestlpr_ros.config import (
 )
 from forestlpr_ros.errors import BadConfig, BadPointCloud, ForestLPRError
 from forestlpr_ros.io.stamps import NS_PER_S
+from forestlpr_ros.loop_closure.types import VERIFY_PARTS
 from forestlpr_ros.ros import messages, params, qos
 from forestlpr_ros.ros.node_config import NodeConfig
 from forestlpr_ros.ros.node_plumbing import (
@@ -79,7 +80,17 @@ from forestlpr_ros.ros.node_plumbing import (
     submap_points,
 )
 
-STAGES = ('preprocess', 'bev', 'model', 'geometry', 'search', 'rerank', 'verify', 'total')
+STAGES = (
+    'preprocess',
+    'bev',
+    'model',
+    'geometry',
+    'search',
+    'rerank',
+    'verify',
+    *VERIFY_PARTS,
+    'total',
+)
 
 
 # ---------------------------------------------------------------------------------------------
