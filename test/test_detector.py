@@ -215,6 +215,24 @@ def test_live_reranking_settings_rebuild_the_kept_targets(clouds, extractor):
     assert closure.match_id in (1, 2) and detector._rerank_target(1)[0].shape != before
 
 
+def test_stored_submaps_are_ready_candidates_and_follow_live_settings(clouds, extractor):
+    """After its result a stored submap gets what it needs as a candidate (normals at its
+    ICP sample) and loses its query-only neighbour grid; a live change of the ICP sample's
+    size rebuilds those samples and normals instead of keeping stale ones."""
+    config = make_config()
+    detector = LoopClosureDetector(config, extractor=extractor)
+    detector.process(clouds['place'], 0)
+    detector._wait_for_candidate()
+    stored = detector._geometry(0)
+    assert 'tree' not in stored._cache and len(stored._cache['source_normals']) == len(
+        stored._cache['source']
+    )
+    smaller = len(stored._cache['source']) // 2
+    detector.update_config(with_overrides(config, {'verification.icp_source_points': smaller}))
+    (closure,) = detector.process(clouds['revisit'], 1 * SECOND)
+    assert closure.match_id == 0 and len(detector._geometry(0)._cache['source']) == smaller
+
+
 def test_reranking_puts_the_place_that_lines_up_first(clouds, extractor):
     from forestlpr_ros.database.place_db import Match
 

@@ -356,3 +356,24 @@ def test_yaw_only_fit_recovers_a_level_motion_and_keeps_roll_and_pitch_zero():
     fit = _rigid_fit(source, tilted, yaw_only=True)
     np.testing.assert_allclose(fit[2, :3], [0.0, 0.0, 1.0], atol=1e-12)
     assert not np.allclose(_rigid_fit(source, tilted)[2, :3], [0.0, 0.0, 1.0], atol=1e-3)
+
+
+def test_a_candidate_prepared_after_its_result_verifies_as_one_built_on_first_use(world):
+    """prepare_candidate builds ahead what a match needs (normals, samples, ground index)
+    and drops the query-only data: the same result, to the bit, as building it on use."""
+    verifier = GeometricVerifier(VerificationConfig())
+    query = verifier.prepare(*world.submap((1.5, -0.5), 0.6, seed=2)[:3])
+    ahead = verifier.prepare(*world.submap((0.0, 0.0), 0.0, seed=1)[:3])
+    on_use = verifier.prepare(*world.submap((0.0, 0.0), 0.0, seed=1)[:3])
+    verifier.prepare_query(ahead)
+    verifier.prepare_candidate(ahead)
+    assert 'tree' not in ahead._cache and 'source_normals' in ahead._cache
+    first, second = verifier.verify(query, ahead), verifier.verify(query, on_use)
+    assert first.accepted and second.accepted
+    np.testing.assert_array_equal(first.transform, second.transform)
+    np.testing.assert_array_equal(first.covariance, second.covariance)
+    assert (first.fitness, first.rmse, first.contrast) == (
+        second.fitness,
+        second.rmse,
+        second.contrast,
+    )

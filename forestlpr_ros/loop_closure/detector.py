@@ -142,6 +142,8 @@ class LoopClosureDetector:
             if available_cores() > 1
             else None
         )
+        # the last stored submap's candidate data, built on that thread after its result
+        self._candidate_job: Future | None = None
 
     @classmethod
     def from_checkpoint(
@@ -184,7 +186,10 @@ class LoopClosureDetector:
         if fixed:
             raise BadConfig(f'{fixed[0]!r} is fixed once the detector is built')
         if config.verification != self.config.verification:
-            self._rerank_targets.clear()  # their spectra follow the re-ranking's settings
+            # what the entries keep for verification follows its settings: rebuilt on use
+            self._wait_for_candidate()
+            self._rerank_targets.clear()
+            self._geometries.clear()
         self.config = config
         self.policy.config = config.policy
         self.verifier.config = config.verification
@@ -295,6 +300,7 @@ class LoopClosureDetector:
     def _match_and_store(
         self, prepared: PreparedSubmap, stamp_ns: int, pose: np.ndarray | None
     ) -> list[LoopClosure]:
+        self._wait_for_candidate()
         timings = dict.fromkeys(('preprocess', 'bev', 'model', 'search', 'rerank', 'verify'), 0.0)
         timings.update(dict.fromkeys(VERIFY_PARTS, 0.0))
         timings.update(prepared.timings_ms)
@@ -343,8 +349,8 @@ class LoopClosureDetector:
             prepared.descriptor, stamp_ns, self.run_id, pose, points=geometry.points
         )
         assert added == query_id
-        self.verifier.release_query(geometry)
         self._remember(query_id, geometry)
+        self._prepare_candidate(geometry)
         lap('add', tick)
         timings['total'] = sum(prepared.timings_ms.values()) + (time.perf_counter() - start) * 1e3
         self.last_timings_ms = timings
@@ -398,6 +404,24 @@ class LoopClosureDetector:
         while len(self._rerank_targets) > _RERANK_CACHE:
             self._rerank_targets.popitem(last=False)
         return target
+
+    def _prepare_candidate(self, geometry: SubmapGeometry) -> None:
+        """What the stored submap needs as a later candidate (its normals, samples,
+        re-ranking target: ~5 ms), built on the geometry's thread while the caller publishes
+        the result; the next search waits for it (:meth:`_wait_for_candidate`)."""
+        if self._beside_model is None or not self.config.verification.enabled:
+            self.verifier.release_query(geometry)
+            return
+        self._candidate_job = self._beside_model.submit(self.verifier.prepare_candidate, geometry)
+
+    def _wait_for_candidate(self) -> None:
+        job, self._candidate_job = self._candidate_job, None
+        if job is None:
+            return
+        try:
+            job.result()
+        except Exception as err:  # that entry builds what it lacks when it is a candidate
+            logger.warning('could not prepare the last entry for verification: %s', err)
 
     def _check_stamp(self, stamp_ns: int) -> None:
         last = self._database.last_stamp_ns(self.run_id)

@@ -449,10 +449,13 @@ class GeometricVerifier:
         fixed-seed sample), what registration moves onto the query."""
         if 'source' not in geometry._cache:
             xyz = geometry.points[:, :3].astype(np.float64)
+            index = np.arange(len(xyz))
             if len(xyz) > self.config.icp_source_points:
                 rng = np.random.default_rng(0)
-                xyz = xyz[rng.choice(len(xyz), self.config.icp_source_points, replace=False)]
+                index = rng.choice(len(xyz), self.config.icp_source_points, replace=False)
+                xyz = xyz[index]
             geometry._cache['source'] = xyz
+            geometry._cache['source_index'] = index
         return geometry._cache['source']
 
     def _fitness_sample(self, geometry: SubmapGeometry) -> np.ndarray:
@@ -465,6 +468,31 @@ class GeometricVerifier:
                 band = band[np.sort(rng.choice(len(band), FITNESS_SAMPLE, replace=False))]
             geometry._cache['fitness_sample'] = band
         return geometry._cache['fitness_sample']
+
+    def _source_normals(self, geometry: SubmapGeometry) -> np.ndarray:
+        """(S,3) unit surface normals at the :meth:`_icp_source` points, from the
+        geometry's own points within ``normal_radius`` (cached): the point-to-plane
+        directions of the covariance when the geometry is the match."""
+        if 'source_normals' not in geometry._cache:
+            self._icp_source(geometry)
+            xyz = geometry.points[:, :3].astype(np.float64)
+            geometry._cache['source_normals'] = _surface_normals(
+                xyz,
+                self._tree(geometry),
+                geometry._cache['source_index'],
+                self.config.normal_radius,
+            )
+        return geometry._cache['source_normals']
+
+    def _ground_index(self, geometry: SubmapGeometry) -> tuple[np.ndarray, cKDTree] | None:
+        """The geometry's ground points (G,3) and a KD-tree of their x, y (cached; None
+        with fewer than 10 ground points): what :meth:`_z_offset` reads of a match."""
+        if 'ground_index' not in geometry._cache:
+            ground = geometry.points[geometry.points[:, 3] <= _BAND_MIN_H, :3]
+            geometry._cache['ground_index'] = (
+                (ground, cKDTree(ground[:, :2])) if len(ground) >= 10 else None
+            )
+        return geometry._cache['ground_index']
 
     def _tree(self, geometry: SubmapGeometry) -> NeighbourGrid:
         """The nearest-neighbour index of the geometry's points (cached): a query's is
@@ -603,15 +631,29 @@ class GeometricVerifier:
     def prepare_query(self, query: SubmapGeometry) -> None:
         """Build now what verifying ``query`` needs whichever its candidates turn out to be
         (its neighbour grid, its rotated re-ranking spectra, its band cells at the BEV
-        resolution for the refinement) and what it needs later as a candidate (its
-        re-ranking target, image and ICP and fitness samples): the detector does it beside
-        the descriptor, before the database search tells it the candidates."""
+        resolution for the refinement): the detector does it beside the descriptor, before
+        the database search tells it the candidates."""
         self._tree(query)
         self._rerank_spectra(query)
         self._image(query, self.bev.resolution)
-        self.rerank_target(query)
-        self._icp_source(query)
-        self._fitness_sample(query)
+
+    def prepare_candidate(self, geometry: SubmapGeometry) -> None:
+        """Build what ``geometry`` needs as a later query's candidate (its re-ranking
+        target, images, ICP and fitness samples, the normals at its ICP sample and its
+        ground's index), then drop what only a query uses (:meth:`release_query`). The
+        detector runs it after the submap's own result, off the next result's path; a
+        candidate without it builds the same on first use."""
+        if len(geometry.band) < self.config.min_points:  # never verified (too_few_points)
+            self.release_query(geometry)
+            return
+        self.rerank_target(geometry)
+        self._image(geometry, self.config.coarse_cell)
+        self._image(geometry, self.bev.resolution)
+        self._icp_source(geometry)
+        self._fitness_sample(geometry)
+        self._source_normals(geometry)
+        self._ground_index(geometry)
+        self.release_query(geometry)
 
     @staticmethod
     def release_query(query: SubmapGeometry) -> None:
@@ -689,11 +731,12 @@ class GeometricVerifier:
     ) -> float:
         """Median z difference of ground points under the x-y-yaw guess (0 without ground)."""
         q_ground = query.points[query.points[:, 3] <= _BAND_MIN_H, :3]
-        m_ground = match.points[match.points[:, 3] <= _BAND_MIN_H, :3]
-        if len(q_ground) < 10 or len(m_ground) < 10:
+        index = self._ground_index(match)
+        if len(q_ground) < 10 or index is None:
             return 0.0
+        m_ground, m_tree = index
         moved = q_ground @ initial[:3, :3].T + initial[:3, 3]
-        distance, nearest = cKDTree(m_ground[:, :2]).query(moved[:, :2], k=1)
+        distance, nearest = m_tree.query(moved[:, :2], k=1)
         close = distance < 2 * self.config.ground_voxel_size
         if close.sum() < 10:
             return 0.0
@@ -810,8 +853,8 @@ class GeometricVerifier:
         terrains line up, right place or not. Covariance = sigma^2 (J^T J)^-1 over the
         registration sample's pairs within ``icp_max_distance`` / 2 (ground included, it is
         what fixes z, roll and pitch) for the point-to-plane residuals n . (T p - q) in the
-        match frame (p a query point, q its match point, n the query surface normal there,
-        from its ``normal_radius`` neighbourhood, rotated into the match frame), with
+        match frame (p a query point, q its match point, n the match's surface normal at q,
+        from its ``normal_radius`` neighbourhood, kept with the match), with
         Jacobian rows J = [n^T, ((T p) x n)^T] (order x, y, z, roll, pitch, yaw) and
         sigma^2 their mean square; a small ridge keeps directions the scene does not
         constrain large rather than infinite.
@@ -827,11 +870,10 @@ class GeometricVerifier:
         if inliers.sum() < 6:
             return fitness, rmse, np.eye(6) * 1e6
         query_xyz = query.points[:, :3].astype(np.float64)
-        normals = _surface_normals(query_xyz, tree, nearest[inliers], config.normal_radius)
+        normals = self._source_normals(match)[inliers]
         rotation, shift = transform[:3, :3], transform[:3, 3]
         p = query_xyz[nearest[inliers]] @ rotation.T + shift
         q = source[inliers]
-        normals = normals @ rotation.T
         jacobian = np.concatenate([normals, np.cross(p, normals)], axis=1)
         information = jacobian.T @ jacobian
         ridge = 1e-6 * max(np.trace(information), 1e-9)
