@@ -132,6 +132,17 @@ def test_gem_matches_hand_computation():
     assert GeM(p=50.0)(torch.tensor([[[1.0], [3.0]]])).item() == pytest.approx(3.0, rel=0.02)
 
 
+def test_gem_by_exp_and_log_matches_the_power():
+    """The inference paths' exp-log form (GeM.exp_log) gives the trained pow form's pooling
+    to float rounding, negative inputs clamped the same way."""
+    tokens = torch.randn(3, 144, 64, generator=torch.Generator().manual_seed(0)).abs()
+    tokens[0, :5] = -1.0
+    gem = GeM(p=2.7)
+    expected = gem(tokens)
+    gem.exp_log = True
+    torch.testing.assert_close(gem(tokens), expected, rtol=1e-5, atol=1e-7)
+
+
 def test_merge_slices_is_renormalised_max():
     slices = torch.zeros(1, 2, 2, 2)
     slices[0, 0] = torch.tensor([[0.2, 0.4], [0.3, 0.3]])

@@ -1,15 +1,16 @@
 """Fast CPU descriptor extraction and the rotation check of a descriptor.
 
 :class:`DescriptorExtractor` runs a :class:`ForestLPR` under ``torch.inference_mode`` with
-timm's fused scaled-dot-product attention and one thread per core, on the fastest *correct*
-path of the CPU it runs on, chosen at construction by measurement:
+one thread per core, on the fastest *correct* path of the CPU it runs on, chosen at
+construction by measurement:
 
 ``fp32``      the model as trained (the peer every other path is checked against);
 ``bf16``      the transformer trunk in bfloat16, the pooling and spectrum head after it in
               fp32 (the head's sums and whitening in bf16 cost cosine: 0.953 for the
-              shipped six-pass weights, 0.9996 with the head in fp32); tried only where
-              oneDNN reports native bf16 (AMX or AVX512-BF16): there it is the fastest
-              path, elsewhere ~2x *slower* than fp32;
+              shipped six-pass weights, 0.9996 with the head in fp32), attention as
+              explicit products and GeM by exp and log (:func:`_faster_kernels`); tried
+              only where oneDNN reports native bf16 (AMX or AVX512-BF16): there it is the
+              fastest path, elsewhere ~2x *slower* than fp32;
 ``int8``      dynamic int8 quantisation (per-channel weights) of the transformer blocks'
               qkv and MLP Linear layers (:func:`int8_layers`), activations quantised per
               call, after their input range was moved into the weights
@@ -62,7 +63,7 @@ import torch.nn.functional as F
 from forestlpr_ros.config import ForestLPRConfig
 from forestlpr_ros.errors import BadConfig, BadPointCloud
 from forestlpr_ros.model.inference_paths import FROZEN, PATHS, Precision
-from forestlpr_ros.model.network import ForestLPR
+from forestlpr_ros.model.network import ForestLPR, GeM
 from forestlpr_ros.threads import available_cores
 
 LOGGER = logging.getLogger(__name__)
@@ -278,7 +279,7 @@ def build_path(model: ForestLPR, path: str, grid: int | None = None) -> torch.nn
     if path == 'bf16':
         trunk = copy.deepcopy(model).eval()
         trunk.backbone.to(torch.bfloat16)
-        return trunk
+        return _faster_kernels(trunk)
     if path in ('int8', 'int8_mlp'):
         import warnings
 
@@ -301,6 +302,20 @@ def build_path(model: ForestLPR, path: str, grid: int | None = None) -> torch.nn
     if path == 'fp32':
         return model
     raise BadConfig(f'unknown inference path {path!r}')
+
+
+def _faster_kernels(model: ForestLPR) -> ForestLPR:
+    """``model`` (a copy of its own) with the kernels that measured faster on the bf16
+    trunk: attention as explicit products instead of the fused kernel (146 tokens, 3
+    heads: 21.4 against 22.2 ms per submap, the same probe cosine) and GeM's power by
+    exp and log (``GeM.exp_log``: -0.9 ms)."""
+    for block in model.backbone.blocks:
+        if hasattr(block.attn, 'fused_attn'):
+            block.attn.fused_attn = False
+    for module in model.modules():
+        if isinstance(module, GeM):
+            module.exp_log = True
+    return model
 
 
 def int8_layers(model: ForestLPR, path: str) -> list[str]:

@@ -124,10 +124,15 @@ class GeM(nn.Module):
         super().__init__()
         self.p = nn.Parameter(torch.tensor([float(p)]))
         self.eps = eps
+        #: ``x ** p`` as ``exp(p log x)``: ~3x faster on the CPU, equal to ~1e-7 but not to
+        #: the bit, so only the inference paths set it (training and the fits keep pow).
+        self.exp_log = False
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         p = self.p
-        return tokens.clamp(min=self.eps).pow(p).mean(dim=1).pow(1.0 / p)
+        clamped = tokens.clamp(min=self.eps)
+        powered = torch.exp(torch.log(clamped) * p) if self.exp_log else clamped.pow(p)
+        return powered.mean(dim=1).pow(1.0 / p)
 
 
 class RingPooling(nn.Module):
