@@ -329,10 +329,17 @@ def _best_correlations(
     windows = np.empty((len(spectrum_t), width, count, width), np.float32)
 
     def correlate(start: int, stop: int) -> None:
+        # one set of buffers per part: a fresh 0.8 MB product per target costs a page-fault
+        # pass and, with other threads running, a TLB shoot-down when it is freed
+        product = torch.empty((length, count, half), dtype=by_row.dtype)
+        shifted = torch.empty((width, count * half), dtype=by_row.dtype)
+        window = torch.empty((width * count, width), dtype=by_row.dtype)
+        flat = product.view(length, count * half)
         for k in range(start, stop):
-            product = (by_row * target_spectra[k][:, None, :]).reshape(length, count * half)
-            window = ((rows @ product).reshape(-1, half) @ columns).real  # (W*A, W)
-            windows[k] = window.reshape(width, count, width).numpy()
+            torch.mul(by_row, target_spectra[k][:, None, :], out=product)
+            torch.matmul(rows, flat, out=shifted)
+            torch.matmul(shifted.view(-1, half), columns, out=window)
+            windows[k] = window.real.reshape(width, count, width).numpy()
 
     parts = 1 if torch.get_num_threads() > 1 else (workers if workers > 0 else len(spectrum_t))
     run_in_parts(correlate, len(spectrum_t), parts)
