@@ -370,6 +370,7 @@ def test_a_candidate_prepared_after_its_result_verifies_as_one_built_on_first_us
     assert 'tree' not in ahead._cache and 'source_normals' in ahead._cache
     first, second = verifier.verify(query, ahead), verifier.verify(query, on_use)
     assert first.accepted and second.accepted
+    assert 'tree' not in on_use._cache  # a match built on use keeps no neighbour grid
     np.testing.assert_array_equal(first.transform, second.transform)
     np.testing.assert_array_equal(first.covariance, second.covariance)
     assert (first.fitness, first.rmse, first.contrast) == (

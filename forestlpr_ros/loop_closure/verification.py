@@ -482,6 +482,7 @@ class GeometricVerifier:
         directions of the covariance when the geometry is the match."""
         if 'source_normals' not in geometry._cache:
             self._icp_source(geometry)
+            had_tree = 'tree' in geometry._cache
             xyz = geometry.points[:, :3].astype(np.float64)
             geometry._cache['source_normals'] = _surface_normals(
                 xyz,
@@ -489,6 +490,8 @@ class GeometricVerifier:
                 geometry._cache['source_index'],
                 self.config.normal_radius,
             )
+            if not had_tree:  # a stored match keeps no neighbour grid (megabytes each)
+                del geometry._cache['tree']
         return geometry._cache['source_normals']
 
     def _ground_index(self, geometry: SubmapGeometry) -> tuple[np.ndarray, cKDTree] | None:
