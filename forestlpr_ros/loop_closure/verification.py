@@ -645,7 +645,7 @@ class GeometricVerifier:
         the database search tells it the candidates."""
         self._tree(query)
         self._rerank_spectra(query)
-        self._image(query, self.bev.resolution)
+        self._cells(query, self.bev.resolution)
 
     def prepare_candidate(self, geometry: SubmapGeometry) -> None:
         """Build what ``geometry`` needs as a later query's candidate (its re-ranking
