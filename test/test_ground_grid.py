@@ -138,8 +138,8 @@ def test_library_method_stays_selectable():
 
 
 def _relax_two_dimensional(cloth, obstacle, lift, iterations):
-    """The membrane's Jacobi iterations written on 2-D views (the formulation before the
-    flattened one in cloth._relax): the reference the faster code must equal bit for bit."""
+    """The membrane's Jacobi iterations written on 2-D numpy views (the formulation before
+    the compiled one in cloth._relax): the reference the faster code must equal bit for bit."""
     rows, cols = cloth.shape
     if rows < 2 or cols < 2:
         return cloth
@@ -189,3 +189,17 @@ def test_settled_forest_cloth_equals_the_two_dimensional_formulation(monkeypatch
     fast = settle(lowest, CSFConfig().grid_lift)
     monkeypatch.setattr(cloth_module, '_relax', _relax_two_dimensional)
     np.testing.assert_array_equal(fast, settle(lowest, CSFConfig().grid_lift))
+
+
+@pytest.mark.parametrize('shape', [(1, 1), (2, 3), (5, 4), (7, 9), (40, 41)])
+def test_pyramid_steps_equal_their_array_formulations(shape):
+    rng = np.random.default_rng(sum(shape))
+    grid = rng.normal(size=shape).astype(np.float32)
+    grid[rng.random(shape) < 0.3] = np.inf
+    rows, cols = shape
+    padded = np.full((rows + rows % 2, cols + cols % 2), np.inf, dtype=np.float32)
+    padded[:rows, :cols] = grid
+    pooled = padded.reshape(padded.shape[0] // 2, 2, padded.shape[1] // 2, 2).min(axis=(1, 3))
+    np.testing.assert_array_equal(cloth_module._min_pool(grid), pooled)
+    fine = np.repeat(np.repeat(pooled, 2, axis=0), 2, axis=1)[:rows, :cols]
+    np.testing.assert_array_equal(cloth_module._upsample(pooled, rows, cols), fine)

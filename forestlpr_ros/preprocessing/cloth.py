@@ -1,4 +1,4 @@
-"""A cloth settled on the lowest points of a grid, as array operations over all nodes at once.
+"""A cloth settled on the lowest points of a grid, every node updated at once per iteration.
 
 CSF (see :mod:`.ground`) lets a cloth rise from below the cloud until it rests on the
 lowest returns, stiff enough not to climb into trunks and shrubs. The library moves one
@@ -18,7 +18,8 @@ same idea, written for a grid:
    is the height a free node may stand above its neighbours' mean; at the default 5 mm and
    0.3 m spacing it rises ~2 cm over a 0.9 m trunk and ~0.2 m over a 3 m shrub, and still
    follows the terrain's bumps closely enough for the 0.5 m classification threshold).
-   Every update is a handful of whole-array operations (Jacobi iterations).
+   Every iteration updates all nodes from the previous iterate (Jacobi), in one compiled
+   pass over the grid.
 3. **Coarse to fine.** The fixed point is found on a pyramid: each coarser level holds the
    lowest value of 2 x 2 nodes (so its membrane lies below the finer obstacle), the
    coarsest level is solved first, and every finer level starts from the coarser solution,
@@ -28,14 +29,15 @@ same idea, written for a grid:
    the crop circle, shadows behind trunks), as CSF's copying of heights does.
 
 A point is ground when ``|z - C| < class_threshold`` (CSF's rule) with C at the point's node
-(:func:`forestlpr_ros.preprocessing.ground.segment_ground`). Cost for the 196 x 198 nodes
-of a 60 m submap: ~15 ms on a 2 GHz Xeon, about half of it numpy's per-call overhead at
-the coarse levels. What it gives against the library is measured by
+(:func:`forestlpr_ros.preprocessing.ground.segment_ground`). Cost for the ~200 x 200 nodes
+of a 60 m submap: ~1.5 ms on a 2-core Xeon (whole-array numpy calls took ~5 ms, most of it
+per-call overhead at the coarse levels). What it gives against the library is measured by
 ``forestlpr bench preprocess`` (``ground_error_m``) and held by test/test_ground_grid.py.
 """
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 #: Jacobi iterations at the finest level, and at every coarser one (cheap: 1/4 the nodes).
@@ -86,6 +88,11 @@ def _node_index(values: np.ndarray, origin: float, inverse: float, count: int) -
     return index
 
 
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the kernels now, not on the first submap."""
+    settle(np.zeros((2 * COARSEST_SIDE + 2, 2 * COARSEST_SIDE + 2), np.float32), 0.005)
+
+
 def settle(lowest: np.ndarray, lift: float) -> np.ndarray:
     """The membrane C (rows, cols) float32 resting on ``lowest`` (``inf`` = empty node)."""
     pyramid = [np.asarray(lowest, dtype=np.float32)]
@@ -100,7 +107,7 @@ def settle(lowest: np.ndarray, lift: float) -> np.ndarray:
     for level in range(levels - 1, -1, -1):
         obstacle = pyramid[level]
         if level < levels - 1:
-            cloth = _upsample(cloth, obstacle.shape)
+            cloth = _upsample(cloth, *obstacle.shape)
             obstacle = np.where(np.isfinite(obstacle), obstacle, cloth)
         else:
             obstacle = cloth.copy()
@@ -109,105 +116,82 @@ def settle(lowest: np.ndarray, lift: float) -> np.ndarray:
     return cloth
 
 
-def _min_pool(grid: np.ndarray) -> np.ndarray:
+@numba.njit(cache=True, nogil=True)
+def _min_pool(grid):
+    """The lowest of each 2 x 2 block (``inf`` past an odd edge), (ceil(H/2), ceil(W/2))."""
     rows, cols = grid.shape
-    padded = np.full((rows + rows % 2, cols + cols % 2), np.inf, dtype=np.float32)
-    padded[:rows, :cols] = grid
-    return padded.reshape(padded.shape[0] // 2, 2, padded.shape[1] // 2, 2).min(axis=(1, 3))
+    pooled = np.full(((rows + 1) // 2, (cols + 1) // 2), np.inf, np.float32)
+    for r in range(rows):
+        for c in range(cols):
+            pooled[r // 2, c // 2] = min(pooled[r // 2, c // 2], grid[r, c])
+    return pooled
 
 
-def _upsample(coarse: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """Each coarse node copied to its 2 x 2 finer nodes, cut to ``shape``."""
-    fine = np.repeat(np.repeat(coarse, 2, axis=0), 2, axis=1)
-    return np.ascontiguousarray(fine[: shape[0], : shape[1]])
+@numba.njit(cache=True, nogil=True)
+def _upsample(coarse, rows, cols):
+    """Each coarse node copied to its 2 x 2 finer nodes, cut to (rows, cols)."""
+    fine = np.empty((rows, cols), np.float32)
+    for r in range(rows):
+        for c in range(cols):
+            fine[r, c] = coarse[r // 2, c // 2]
+    return fine
 
 
 def _relax(cloth: np.ndarray, obstacle: np.ndarray, lift: float, iterations: int) -> np.ndarray:
-    """Jacobi iterations of C = min(obstacle, mean4(C) + lift).
+    """Jacobi iterations of C = min(obstacle, mean4(C) + lift), stopping early once no node
+    moves more than ``TOLERANCE`` over an iteration (checked every eighth).
 
     Beyond the edges the cloth is extended linearly, so that a plane is a fixed point right
-    up to the border (a mirrored edge would be a ridge the membrane could not climb).
-
-    The update runs on the flattened padded grid: rows 1 .. H of a (H + 2, W + 2) buffer
-    are one contiguous run, and its four neighbours are the same run shifted by one row or
-    one element, so every operation is on contiguous 1-D arrays (~2x faster than 2-D
-    views). The two border columns inside that run get meaningless values, overwritten by
-    the edge extension before they are read; two buffers take turns, so nothing is copied.
-    Every node gets the same float32 operations in the same order as a 2-D formulation.
+    up to the border (a mirrored edge would be a ridge the membrane could not climb). One
+    compiled pass per iteration: the coarse levels are a few dozen nodes, where whole-array
+    calls would cost more in overhead than in arithmetic.
     """
     rows, cols = cloth.shape
     if rows < 2 or cols < 2:
         return cloth
-    width = cols + 2
-    run = rows * width
-    # Zeros: the corners are never written and stay finite in the meaningless columns.
-    current = np.zeros((rows + 2, width), dtype=np.float32)
-    following = np.zeros_like(current)
+    return _jacobi(
+        np.ascontiguousarray(cloth, dtype=np.float32),
+        np.ascontiguousarray(obstacle, dtype=np.float32),
+        np.float32(lift),
+        int(iterations),
+        float(TOLERANCE),
+    )
+
+
+@numba.njit(cache=True, nogil=True)
+def _jacobi(cloth, obstacle, lift, iterations, tolerance):
+    """The iterations of :func:`_relax` on a (rows + 2, cols + 2) buffer pair, float32
+    throughout: border = 2 edge - inside, then ((up + down) + left + right) / 4 + lift."""
+    rows, cols = cloth.shape
+    current = np.zeros((rows + 2, cols + 2), np.float32)
+    following = np.zeros((rows + 2, cols + 2), np.float32)
     current[1:-1, 1:-1] = cloth
-    bound = np.full((rows, width), np.inf, dtype=np.float32)
-    bound[:, 1:-1] = obstacle
-    bound = bound.ravel()
-    lift32 = np.float32(lift)
-    quarter = np.float32(0.25)
-    edges = _edge_extensions(rows, cols)
-    doubled = [np.empty(current[edge].shape, dtype=np.float32) for _, edge, _ in edges]
-    # Every view an iteration touches, made once per direction (buffer a -> b, b -> a):
-    # at the coarse levels the per-call overhead, not the arithmetic, is the cost.
-    passes = []
-    for source, target in ((current, following), (following, current)):
-        flat = source.ravel()
-        passes.append(
-            (
-                [
-                    (source[border], source[edge], source[inside], twice)
-                    for (border, edge, inside), twice in zip(edges, doubled)
-                ],
-                target.ravel()[width : width + run],
-                flat[:run],
-                flat[2 * width : 2 * width + run],
-                flat[width - 1 : width - 1 + run],
-                flat[width + 1 : width + 1 + run],
-                target[1:-1, 1:-1],
-                source[1:-1, 1:-1],
-            )
-        )
-    result = current
     for iteration in range(iterations):
-        extensions, neighbours, up, down, left, right, new, old = passes[iteration % 2]
-        for border, edge, inside, twice in extensions:
-            np.add(edge, edge, out=twice)  # 2 x, exactly
-            np.subtract(twice, inside, out=border)
-        np.add(up, down, out=neighbours)
-        neighbours += left
-        neighbours += right
-        neighbours *= quarter
-        neighbours += lift32
-        np.minimum(neighbours, bound, out=neighbours)
-        result = new
-        if iteration % 8 == 7 and float(np.abs(new - old).max()) < TOLERANCE:
-            break
-    return result.copy()
+        for c in range(1, cols + 1):
+            current[0, c] = (current[1, c] + current[1, c]) - current[2, c]
+            current[rows + 1, c] = (current[rows, c] + current[rows, c]) - current[rows - 1, c]
+        for r in range(1, rows + 1):
+            current[r, 0] = (current[r, 1] + current[r, 1]) - current[r, 2]
+            current[r, cols + 1] = (current[r, cols] + current[r, cols]) - current[r, cols - 1]
+        for r in range(1, rows + 1):
+            _relax_row(
+                current[r - 1], current[r + 1], current[r], obstacle[r - 1], following[r], lift
+            )
+        current, following = following, current
+        if iteration % 8 == 7:
+            moved = np.float32(0.0)
+            for r in range(1, rows + 1):
+                for c in range(1, cols + 1):
+                    moved = max(moved, abs(current[r, c] - following[r, c]))
+            if np.float64(moved) < tolerance:
+                break
+    return current[1:-1, 1:-1].copy()
 
 
-def _edge_extensions(rows: int, cols: int) -> list[tuple[tuple, tuple, tuple]]:
-    """(border, edge, inside) indices of a (rows + 2, cols + 2) buffer: border = 2 edge - inside.
-
-    The first and last rows together as one strided view (rows 0 and rows + 1 from 1 and
-    rows, and 2 and rows - 1) where there are at least four rows; the columns one at a time
-    (a view two columns wide would make every operation's inner loop two elements long).
-    """
-    inner_rows = slice(1, rows + 1)
-    inner_cols = slice(1, cols + 1)
-    if rows >= 4:
-        row_triples = [
-            (slice(0, rows + 2, rows + 1), slice(1, rows + 1, rows - 1), slice(2, rows, rows - 3))
-        ]
-    else:
-        row_triples = [(0, 1, 2), (rows + 1, rows, rows - 1)]
-    extensions = [
-        ((border, inner_cols), (edge, inner_cols), (inside, inner_cols))
-        for border, edge, inside in row_triples
-    ]
-    for border, edge, inside in ((0, 1, 2), (cols + 1, cols, cols - 1)):
-        extensions.append(((inner_rows, border), (inner_rows, edge), (inner_rows, inside)))
-    return extensions
+@numba.njit(cache=True, nogil=True, inline='always')
+def _relax_row(up, down, row, obstacle, out, lift):
+    quarter = np.float32(0.25)
+    for c in range(1, row.shape[0] - 1):
+        value = (up[c] + down[c]) + row[c - 1]
+        value = (value + row[c + 1]) * quarter + lift
+        out[c] = min(value, obstacle[c - 1])
