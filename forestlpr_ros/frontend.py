@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from forestlpr_ros.bev import bev_slices
+from forestlpr_ros.bev import bev_slices, density
 from forestlpr_ros.config import BevConfig, ForestLPRConfig, PreprocessConfig
 from forestlpr_ros.preprocessing import Preprocessor, PreprocessResult
 
@@ -46,6 +46,7 @@ class Frontend:
         self.preprocess_config = preprocess if preprocess is not None else config.preprocess
         self.bev_config = bev if bev is not None else config.bev
         self.preprocessor = Preprocessor(self.preprocess_config)
+        density.warm_up()
 
     def run(
         self,

@@ -13,6 +13,32 @@ from forestlpr_ros.config import BevConfig
 CONFIG = BevConfig()  # 60 m, 0.5 m cells (G = 120), 5 slices of 1 m from 1 m
 
 
+def _counts_as_arrays(points, config):
+    """The module docstring's formulas as whole-array numpy (the compiled pass's reference)."""
+    x, y, h = (np.asarray(points[:, axis], dtype=np.float64) for axis in range(3))
+    half, cells = config.size / 2.0, config.grid_cells
+    row = np.floor((half - x) / config.resolution)
+    col = np.floor((half - y) / config.resolution)
+    level = np.floor((h - config.z_min) / config.slice_height)
+    inside = (row >= 0) & (row < cells) & (col >= 0) & (col < cells)
+    inside &= (level >= 0) & (level < config.num_slices)
+    flat = (level[inside].astype(np.int64) * cells + row[inside].astype(np.int64)) * cells
+    flat += col[inside].astype(np.int64)
+    counts = np.bincount(flat, minlength=config.num_slices * cells * cells)
+    return counts.reshape(config.num_slices, cells, cells)
+
+
+@pytest.mark.parametrize('dtype', [np.float32, np.float64, np.int32])
+def test_counts_equal_the_array_formulas_on_edges_and_bad_values(dtype):
+    rng = np.random.default_rng(3)
+    points = rng.uniform(-31, 31, (20_000, 3))
+    points[:, 2] = rng.uniform(0, 7, len(points))
+    edges = np.array([[-30, 0, 1], [30, 0, 1], [0, -30, 1], [0, 30, 1], [0, 0, 6], [0, 0, 0.999]])
+    points = np.concatenate([points, edges, [[np.nan, 0, 2], [0, np.inf, 2], [0, 0, -np.inf]]])
+    points = points.astype(dtype) if dtype != np.int32 else np.round(points[:-3]).astype(dtype)
+    np.testing.assert_array_equal(bev_counts(points, CONFIG), _counts_as_arrays(points, CONFIG))
+
+
 def test_hand_placed_points_land_in_the_documented_cells():
     points = np.array(
         [

@@ -26,6 +26,7 @@ forward up and left on the left.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from forestlpr_ros.config import BevConfig
@@ -36,22 +37,38 @@ def bev_counts(points_h: np.ndarray, config: BevConfig) -> np.ndarray:
     points = np.asarray(points_h)
     if points.ndim != 2 or points.shape[1] < 3:
         raise ValueError(f'points must have shape (M, 3), got {points.shape!r}')
-    cells = config.grid_cells
-    slices = config.num_slices
-    half = config.size / 2.0
-    x = np.asarray(points[:, 0], dtype=np.float64)
-    y = np.asarray(points[:, 1], dtype=np.float64)
-    h = np.asarray(points[:, 2], dtype=np.float64)
-    row = np.floor((half - x) / config.resolution)
-    col = np.floor((half - y) / config.resolution)
-    level = np.floor((h - config.z_min) / config.slice_height)
-    inside = (
-        (row >= 0) & (row < cells) & (col >= 0) & (col < cells) & (level >= 0) & (level < slices)
+    if points.dtype not in (np.float32, np.float64):
+        points = points.astype(np.float64)
+    counts = _count_cells(
+        points,
+        config.size / 2.0,
+        float(config.resolution),
+        float(config.z_min),
+        float(config.slice_height),
+        config.grid_cells,
+        config.num_slices,
     )
-    flat = (level[inside].astype(np.int64) * cells + row[inside].astype(np.int64)) * cells
-    flat += col[inside].astype(np.int64)
-    counts = np.bincount(flat, minlength=slices * cells * cells)
-    return counts.reshape(slices, cells, cells)
+    return counts.reshape(config.num_slices, config.grid_cells, config.grid_cells)
+
+
+@numba.njit(cache=True, nogil=True)
+def _count_cells(points, half, resolution, z_min, slice_height, cells, slices):
+    """The counts of :func:`bev_counts`, flat, in one pass: each point's row, column and
+    slice as ``floor`` of the float64 quotients (the module docstring's formulas)."""
+    counts = np.zeros(slices * cells * cells, np.int64)
+    for p in range(points.shape[0]):
+        row = np.floor((half - np.float64(points[p, 0])) / resolution)
+        col = np.floor((half - np.float64(points[p, 1])) / resolution)
+        level = np.floor((np.float64(points[p, 2]) - z_min) / slice_height)
+        if 0 <= row < cells and 0 <= col < cells and 0 <= level < slices:
+            counts[(np.int64(level) * cells + np.int64(row)) * cells + np.int64(col)] += 1
+    return counts
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the counting kernel, float32 and float64."""
+    for dtype in (np.float32, np.float64):
+        bev_counts(np.zeros((1, 3), dtype), BevConfig())
 
 
 def density_images(counts: np.ndarray) -> np.ndarray:
