@@ -185,7 +185,7 @@ def test_settled_forest_cloth_equals_the_two_dimensional_formulation(monkeypatch
         int((float(y.max()) - float(y.min())) / step) + 4,
         int((float(x.max()) - float(x.min())) / step) + 4,
     )
-    lowest, _ = cloth_module.lowest_raster(x, y, z, x0, y0, shape, step)
+    lowest, _ = cloth_module.lowest_raster(points, x0, y0, shape, step)
     fast = settle(lowest, CSFConfig().grid_lift)
     monkeypatch.setattr(cloth_module, '_relax', _relax_two_dimensional)
     np.testing.assert_array_equal(fast, settle(lowest, CSFConfig().grid_lift))
@@ -203,3 +203,29 @@ def test_pyramid_steps_equal_their_array_formulations(shape):
     np.testing.assert_array_equal(cloth_module._min_pool(grid), pooled)
     fine = np.repeat(np.repeat(pooled, 2, axis=0), 2, axis=1)[:rows, :cols]
     np.testing.assert_array_equal(cloth_module._upsample(pooled, rows, cols), fine)
+
+
+@pytest.mark.parametrize('dtype', [np.float32, np.float64])
+def test_raster_and_classification_equal_their_array_formulations(dtype):
+    points = forest_scene(60_000, seed=5).points.astype(dtype)
+    x, y, z = (np.ascontiguousarray(points[:, axis]) for axis in range(3))
+    step = CSFConfig().cloth_resolution
+    x0, y0 = float(x.min()) - 2 * step, float(y.min()) - 2 * step
+    shape = (int((float(y.max()) - y0) / step) + 2, int((float(x.max()) - x0) / step) + 2)
+    lowest, node = cloth_module.lowest_raster(points, x0, y0, shape, step)
+
+    def node_index(values, origin, count):
+        scaled = np.subtract(values, origin)
+        scaled *= 1.0 / step
+        scaled += 0.5
+        return np.clip(scaled.astype(np.int32), 0, count - 1)
+
+    expected_node = node_index(y, y0, shape[0]) * shape[1] + node_index(x, x0, shape[1])
+    expected = np.full(shape[0] * shape[1], np.inf, dtype=np.float32)
+    np.minimum.at(expected, expected_node, z.astype(np.float32))
+    np.testing.assert_array_equal(node, expected_node)
+    np.testing.assert_array_equal(lowest.ravel(), expected)
+    cloth = settle(lowest, CSFConfig().grid_lift)
+    threshold = np.float32(CSFConfig().class_threshold)
+    mask = np.abs(z - cloth.ravel().take(node)) < threshold
+    np.testing.assert_array_equal(segment_ground(points, CSFConfig()).mask, mask)

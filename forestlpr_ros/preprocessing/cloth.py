@@ -50,9 +50,7 @@ TOLERANCE = 0.002
 
 
 def lowest_raster(
-    x: np.ndarray,
-    y: np.ndarray,
-    z: np.ndarray,
+    points: np.ndarray,
     x0: float,
     y0: float,
     shape: tuple[int, int],
@@ -60,32 +58,33 @@ def lowest_raster(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Lowest z (rows, cols) float32 per node (``inf`` where empty), each point's node (N,) int32.
 
-    A point belongs to the node ``int((x - x0) / r + 0.5)`` (CSF's rasterisation).
+    ``points`` (N, >=3) float32 or float64. A point belongs to the node
+    ``int((x - x0) / r + 0.5)`` (CSF's rasterisation), computed in the points' dtype and
+    clipped to the grid; one compiled pass over the rows.
     """
+    points = np.ascontiguousarray(points)
+    if points.dtype not in (np.float32, np.float64):
+        points = points.astype(np.float64)
     rows, cols = shape
-    inverse = 1.0 / resolution
-    col = _node_index(x, x0, inverse, cols)
-    node = _node_index(y, y0, inverse, rows)
-    node *= cols
-    node += col
-    lowest = np.full(rows * cols, np.inf, dtype=np.float32)
-    np.minimum.at(lowest, node, z.astype(np.float32, copy=False))
+    constants = np.array([x0, y0, 1.0 / resolution, 0.5], dtype=points.dtype)
+    lowest, node = _lowest_per_node(points, constants, rows, cols)
     return lowest.reshape(rows, cols), node
 
 
-def _node_index(values: np.ndarray, origin: float, inverse: float, count: int) -> np.ndarray:
-    """``int((v - origin) * inverse + 0.5)`` clipped to [0, count), as int32.
-
-    The same arithmetic as the expression (in the dtype of ``values``), done in place on
-    one temporary; int32 (a cloth has at most MAX_CLOTH_NODES nodes) converts, clips and
-    combines ~2x faster than int64 here.
-    """
-    scaled = np.subtract(values, origin)
-    scaled *= inverse
-    scaled += 0.5
-    index = scaled.astype(np.int32)
-    np.clip(index, 0, count - 1, out=index)
-    return index
+@numba.njit(cache=True, nogil=True)
+def _lowest_per_node(points, constants, rows, cols):
+    x0, y0, inverse, half = constants[0], constants[1], constants[2], constants[3]
+    lowest = np.full(rows * cols, np.inf, np.float32)
+    node = np.empty(points.shape[0], np.int32)
+    for p in range(points.shape[0]):
+        col = np.int32((points[p, 0] - x0) * inverse + half)
+        row = np.int32((points[p, 1] - y0) * inverse + half)
+        col = min(max(col, 0), cols - 1)
+        row = min(max(row, 0), rows - 1)
+        index = row * cols + col
+        node[p] = index
+        lowest[index] = min(lowest[index], np.float32(points[p, 2]))
+    return lowest, node
 
 
 def warm_up() -> None:

@@ -65,6 +65,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from forestlpr_ros.config import CSFConfig
@@ -351,11 +352,10 @@ def _segment_with_grid_cloth(xyz: np.ndarray, config: CSFConfig) -> GroundSegmen
         )
     timings: dict[str, float] = {}
     start = time.perf_counter()
-    # Contiguous copies: reductions and arithmetic on a strided column of (N, 3) run
-    # several times slower, and each column is read a few times here.
-    x, y, z = (np.ascontiguousarray(xyz[:, axis]) for axis in range(3))
-    x_min, x_max = float(x.min()), float(x.max())
-    y_min, y_max = float(y.min()), float(y.max())
+    points = np.ascontiguousarray(xyz[:, :3])
+    if points.dtype not in (np.float32, np.float64):
+        points = points.astype(np.float64)
+    x_min, x_max, y_min, y_max = (float(v) for v in _xy_bounds(points))
     step = config.cloth_resolution
     rows, cols = _cloth_shape(x_min, x_max, y_min, y_max, step)
     if rows * cols > MAX_CLOTH_NODES:
@@ -366,17 +366,50 @@ def _segment_with_grid_cloth(xyz: np.ndarray, config: CSFConfig) -> GroundSegmen
         )
     x0 = x_min - _BORDER * step
     y0 = y_min - _BORDER * step
-    lowest, node = lowest_raster(x, y, z, x0, y0, (rows, cols), step)
+    lowest, node = lowest_raster(points, x0, y0, (rows, cols), step)
     timings['ground_candidates'] = (time.perf_counter() - start) * 1000
     start = time.perf_counter()
     heights = settle(lowest, config.grid_lift)
     timings['csf'] = (time.perf_counter() - start) * 1000
     start = time.perf_counter()
-    offset = z - heights.ravel().take(node)
-    mask = np.abs(offset) < np.float32(config.class_threshold)
+    mask = _near_cloth(points, heights.ravel(), node, np.float32(config.class_threshold))
     timings['classify'] = (time.perf_counter() - start) * 1000
     cloth = Cloth(x0=x0, y0=y0, resolution=step, heights=heights.astype(np.float64))
     return GroundSegmentation(mask, cloth, int(np.isfinite(lowest).sum()), timings)
+
+
+@numba.njit(cache=True, nogil=True)
+def _xy_bounds(points):
+    """x min, x max, y min, y max of (N, >=3) points, in their dtype."""
+    x_min = x_max = points[0, 0]
+    y_min = y_max = points[0, 1]
+    for p in range(1, points.shape[0]):
+        x_min = min(x_min, points[p, 0])
+        x_max = max(x_max, points[p, 0])
+        y_min = min(y_min, points[p, 1])
+        y_max = max(y_max, points[p, 1])
+    return x_min, x_max, y_min, y_max
+
+
+@numba.njit(cache=True, nogil=True)
+def _near_cloth(points, heights, node, threshold):
+    """CSF's rule at each point's node: |z - C| < threshold (in the points' dtype)."""
+    mask = np.empty(points.shape[0], np.bool_)
+    for p in range(points.shape[0]):
+        mask[p] = abs(points[p, 2] - heights[node[p]]) < threshold
+    return mask
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the grid cloth's kernels, float32 and float64."""
+    from forestlpr_ros.preprocessing import cloth
+
+    cloth.warm_up()
+    for dtype in (np.float32, np.float64):
+        points = np.zeros((3, 3), dtype)
+        _near_cloth(points, np.zeros(1, np.float32), np.zeros(3, np.int32), np.float32(0.5))
+        _xy_bounds(points)
+        cloth.lowest_raster(points, -1.0, -1.0, (2, 2), 1.0)
 
 
 def library_ground_mask(points: np.ndarray, config: CSFConfig) -> np.ndarray:

@@ -30,7 +30,7 @@ import numpy as np
 
 from forestlpr_ros.config import PreprocessConfig
 from forestlpr_ros.errors import BadPointCloud
-from forestlpr_ros.preprocessing import cloth, denoise, height
+from forestlpr_ros.preprocessing import denoise, ground, height
 from forestlpr_ros.preprocessing.denoise import outlier_mask
 from forestlpr_ros.preprocessing.ground import segment_ground
 from forestlpr_ros.preprocessing.height import normalise_heights
@@ -105,7 +105,7 @@ class Preprocessor:
         self.config = config or PreprocessConfig()
         denoise.warm_up()  # the compiled kernels load now, not on the first submap
         height.warm_up()
-        cloth.warm_up()
+        ground.warm_up()
 
     def run(self, points: np.ndarray) -> PreprocessResult:
         """Points (N,3) in the submap frame (sensor at the origin, z up, metres)."""
