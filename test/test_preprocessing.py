@@ -16,7 +16,13 @@ from forestlpr_ros.preprocessing.ground import (
     silenced_stdout,
     simulate_cloth,
 )
-from forestlpr_ros.preprocessing.height import ground_elevation, heights_exact, heights_terrain
+from forestlpr_ros.preprocessing.height import (
+    band_rows,
+    ground_elevation,
+    heights_exact,
+    heights_terrain,
+    terrain_grid,
+)
 
 TERRAIN = Terrain(
     offset=-1.5,
@@ -453,3 +459,28 @@ def test_terrain_grid_far_centres_equal_the_kd_tree_formula_on_ground_bins():
     np.testing.assert_allclose(
         grid.ravel()[far][expected_valid], expected[expected_valid], atol=1e-9
     )
+
+
+@pytest.mark.parametrize('dtype', [np.float32, np.float64])
+def test_band_rows_are_the_terrain_heights_selected(dtype):
+    """The pipeline's one-pass band (heights of the non-ground rows and the selection) is
+    heights_terrain on those rows, then h_min < h < h_max, on ground with gaps (centres
+    without ground, renormalised stencils, dropped points)."""
+    rng = np.random.default_rng(7)
+    points = rng.uniform(-30, 30, (40_000, 3))
+    points[:, 2] = rng.uniform(-0.5, 8, len(points))
+    is_ground = rng.random(len(points)) < 0.05
+    is_ground &= (points[:, 0] < 5) | (np.abs(points[:, 1]) < 3)  # bare patches beyond
+    points[is_ground, 2] = rng.normal(0, 0.2, int(is_ground.sum()))
+    points = points.astype(dtype)
+    ground, config = points[is_ground], HeightConfig()
+    grid = terrain_grid(points, ground, config, skip=is_ground)
+    band, raw_z, valid, highest = band_rows(points, is_ground, grid, 1.0, 6.0)
+    h, ok = heights_terrain(points[~is_ground], ground, config)
+    keep = ok & (h > np.float32(1.0)) & (h < np.float32(6.0))
+    assert 0 < keep.sum() < ok.sum() < len(h)  # some dropped, some outside the band
+    expected = points[~is_ground][keep]
+    np.testing.assert_array_equal(raw_z, expected[:, 2])
+    expected[:, 2] = h[keep]
+    np.testing.assert_array_equal(band, expected)
+    assert band.dtype == dtype and valid == ok.sum() and highest == np.nanmax(h[ok])

@@ -23,13 +23,15 @@ Two methods, both returning ``(h, valid)`` with h (M,) float64 metres and valid 
   forest-like cloud: median error ~4 cm, 95th percentile ~14 cm (the exact formula spikes
   towards single ground points right below a point, which a 0.5 m grid smooths out; the
   binning itself adds ~0 to that); test/test_preprocessing.py holds the bounds. Cost for
-  300k points: ~20 ms CPU instead of
-  minutes (the exact formula touches ~10^3 ground points per point near the sensor).
+  300k points: ~6 ms for the grid (:func:`terrain_grid`) and ~2.5 ms for the per-point
+  pass that also selects the band (:func:`band_rows`), instead of minutes (the exact
+  formula touches ~10^3 ground points per point near the sensor).
 """
 
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 
 import numba
 import numpy as np
@@ -127,6 +129,70 @@ def heights_exact(
     return points[:, 2] - elevation, valid
 
 
+@dataclass(frozen=True)
+class TerrainGrid:
+    """The terrain method's elevations at the grid centres some point needs.
+
+    Centre (i, j) sits at ((i + 0.5) cell, (j + 0.5) cell); ``elevation`` is the flat
+    float32 grid (0 where invalid) with (i0, j0) its first centre and ``cols`` per row;
+    ``weight`` 1.0 where a centre has ground, 0.0 where not; ``full`` True for cells all
+    four of whose centres have ground (only those need no renormalisation).
+    """
+
+    elevation: np.ndarray
+    weight: np.ndarray
+    full: np.ndarray
+    origin: tuple[int, int]
+    cols: int
+    scale: np.float32
+
+
+def terrain_grid(
+    points: np.ndarray,
+    ground: np.ndarray,
+    config: HeightConfig,
+    skip: np.ndarray | None = None,
+) -> TerrainGrid | None:
+    """The grid for ``points`` (N, >=3), leaving out the rows where ``skip`` (N,) is True
+    (the ground itself); None when no point is left or there is no ground."""
+    points = _point_rows(points)
+    skip = _skip_rows(skip, len(points))
+    ground = np.asarray(ground, dtype=np.float64).reshape(-1, 3)
+    cell = config.terrain_cell
+    scale = np.float32(1.0 / cell)
+    count, low_i, low_j, high_i, high_j = _cell_bounds(points, skip, scale)
+    if count == 0 or len(ground) == 0:
+        return None
+    reach = int(np.ceil(config.radius / cell)) + 1
+    gi = np.floor(ground[:, 0] / cell - 0.5).astype(np.int64)
+    gj = np.floor(ground[:, 1] / cell - 0.5).astype(np.int64)
+    i0 = min(int(low_i), int(gi.min()) - reach)
+    j0 = min(int(low_j), int(gj.min()) - reach)
+    shape = (
+        max(int(high_j) + 2, int(gj.max()) + reach + 1) - j0,
+        max(int(high_i) + 2, int(gi.max()) + reach + 1) - i0,
+    )
+    cols = shape[1]
+    # Centres some point's stencil (its cell's lower-left centre and the three beyond) uses.
+    needed = np.zeros(shape, dtype=bool)
+    _mark_cells(points, skip, scale, i0, j0, cols, needed.ravel())
+    needed[:, 1:] |= needed[:, :-1]
+    needed[1:, :] |= needed[:-1, :]
+    elevation, valid = _grid_elevation(ground, (i0, j0), shape, needed, config)
+    full = np.zeros(shape, dtype=bool)
+    full[:-1, :-1] = (
+        (valid[:-1, :-1] > 0) & (valid[1:, :-1] > 0) & (valid[:-1, 1:] > 0) & (valid[1:, 1:] > 0)
+    )
+    return TerrainGrid(
+        elevation=elevation.astype(np.float32).ravel(),
+        weight=valid.astype(np.float32).ravel(),
+        full=full.ravel(),
+        origin=(i0, j0),
+        cols=cols,
+        scale=scale,
+    )
+
+
 def heights_terrain(
     points: np.ndarray, ground: np.ndarray, config: HeightConfig
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -135,153 +201,166 @@ def heights_terrain(
     The per-point work (cell index, bilinear weights, interpolation) is float32: positions
     to ~4 um at 30 m, far below the grid's own approximation error.
     """
-    points = np.asarray(points).reshape(-1, 3)
-    ground = np.asarray(ground, dtype=np.float64).reshape(-1, 3)
-    if len(points) == 0 or len(ground) == 0:
+    points = _point_rows(points)
+    grid = terrain_grid(points, ground, config)
+    if grid is None:
         return np.full(len(points), np.nan, dtype=np.float32), np.zeros(len(points), dtype=bool)
-    cell = config.terrain_cell
-    # Centre (i, j) of the terrain grid sits at ((i + 0.5) cell, (j + 0.5) cell); the grid
-    # spans the points' stencils and everything the ground within R can reach.
-    ci, cj, tx, ty, low, high = _point_cells(points, np.float32(1.0 / cell))
-    reach = int(np.ceil(config.radius / cell)) + 1
-    gi = np.floor(ground[:, 0] / cell - 0.5).astype(np.int64)
-    gj = np.floor(ground[:, 1] / cell - 0.5).astype(np.int64)
-    i0 = min(int(low[0]), int(gi.min()) - reach)
-    j0 = min(int(low[1]), int(gj.min()) - reach)
-    shape = (
-        max(int(high[1]) + 2, int(gj.max()) + reach + 1) - j0,
-        max(int(high[0]) + 2, int(gi.max()) + reach + 1) - i0,
-    )
-    cols = shape[1]
-    # Centres some point's stencil (its cell's lower-left centre and the three beyond) uses.
-    needed = np.zeros(shape, dtype=bool)
-    flat = _flat_cells(ci, cj, i0, j0, cols, needed.ravel())
-    needed[:, 1:] |= needed[:, :-1]
-    needed[1:, :] |= needed[:-1, :]
-    grid, grid_valid = _grid_elevation(ground, (i0, j0), shape, needed, config)
-    grid = grid.astype(np.float32).ravel()
-    h = _heights_above(grid, cols, flat, tx, ty, points)
-    valid = np.ones(len(points), dtype=bool)
-    # Where a stencil has centres without ground, renormalise over the centres that have it.
-    if not grid_valid[needed].all():
-        full = np.zeros(shape, dtype=bool)
-        full[:-1, :-1] = (
-            (grid_valid[:-1, :-1] > 0)
-            & (grid_valid[1:, :-1] > 0)
-            & (grid_valid[:-1, 1:] > 0)
-            & (grid_valid[1:, 1:] > 0)
+    return _heights(points, grid.elevation, grid.weight, grid.full, *grid.origin, grid.cols,
+                    grid.scale)  # fmt: skip
+
+
+def band_rows(
+    points: np.ndarray,
+    skip: np.ndarray,
+    grid: TerrainGrid,
+    h_min: float,
+    h_max: float,
+) -> tuple[np.ndarray, np.ndarray, int, float]:
+    """The rows of ``points`` (N, >=3) not in ``skip`` whose terrain height h lies in
+    (h_min, h_max), in order, with z replaced by h, their raw z, the number of those rows
+    that had a valid h and the largest such h (NaN if none): :func:`heights_terrain` and the
+    band's selection in one pass, without copying the non-ground rows first."""
+    points = _point_rows(points)
+    skip = _skip_rows(skip, len(points))
+    if not len(skip):
+        skip = np.zeros(len(points), dtype=bool)
+    out, raw_z, valid, highest = _band(
+        points, skip, grid.elevation, grid.weight, grid.full,
+        *grid.origin, grid.cols, grid.scale, np.float32(h_min), np.float32(h_max),
+    )  # fmt: skip
+    return out, raw_z, int(valid), float(highest)
+
+
+def _point_rows(points: np.ndarray) -> np.ndarray:
+    points = np.ascontiguousarray(points)
+    points = points.reshape(-1, points.shape[-1] if points.ndim == 2 else 3)
+    if points.dtype not in (np.float32, np.float64):
+        points = points.astype(np.float64)
+    return points
+
+
+def _skip_rows(skip: np.ndarray | None, count: int) -> np.ndarray:
+    """The skip mask as the kernels take it: an empty array for none."""
+    if skip is None:
+        return np.zeros(0, dtype=bool)
+    skip = np.ascontiguousarray(skip, dtype=bool)
+    if skip.shape != (count,):
+        raise ValueError(f'skip mask of shape {skip.shape!r} for {count} points')
+    return skip
+
+
+@numba.njit(cache=True, nogil=True, inline='always')
+def _cell_of(x, y, scale):
+    """A point's terrain cell (i, j) (the centre at its lower left) and its place in it
+    (tx, ty) in [0, 1), float32: positions to ~4 um at 30 m."""
+    half = np.float32(0.5)
+    u = np.float32(x) * scale - half
+    v = np.float32(y) * scale - half
+    fu = np.floor(u)
+    fv = np.floor(v)
+    return np.int64(fu), np.int64(fv), u - fu, v - fv
+
+
+@numba.njit(cache=True, nogil=True)
+def _cell_bounds(points, skip, scale):
+    """(rows counted, lowest i, lowest j, highest i, highest j) of the points' cells: the
+    cells of the extreme x and y (a cell index never decreases as x or y grows)."""
+    x_low = y_low = np.inf
+    x_high = y_high = -np.inf
+    count = 0
+    for p in range(points.shape[0]):
+        if skip.shape[0] and skip[p]:
+            continue
+        x_low, x_high = min(x_low, points[p, 0]), max(x_high, points[p, 0])
+        y_low, y_high = min(y_low, points[p, 1]), max(y_high, points[p, 1])
+        count += 1
+    if count == 0:
+        return 0, 0, 0, 0, 0
+    low_i, low_j, _, _ = _cell_of(x_low, y_low, scale)
+    high_i, high_j, _, _ = _cell_of(x_high, y_high, scale)
+    return count, low_i, low_j, high_i, high_j
+
+
+@numba.njit(cache=True, nogil=True)
+def _mark_cells(points, skip, scale, i0, j0, cols, needed):
+    for p in range(points.shape[0]):
+        if skip.shape[0] and skip[p]:
+            continue
+        i, j, _, _ = _cell_of(points[p, 0], points[p, 1], scale)
+        needed[(j - j0) * cols + (i - i0)] = True
+
+
+@numba.njit(cache=True, nogil=True, inline='always')
+def _interpolate(grid, f, cols, tx, ty):
+    """Bilinear interpolation of a flat grid in cell ``f`` (its lower-left centre) at
+    (tx, ty): along x on both rows, then along y."""
+    bottom = (grid[f + 1] - grid[f]) * tx + grid[f]
+    top = (grid[f + cols + 1] - grid[f + cols]) * tx + grid[f + cols]
+    return (top - bottom) * ty + bottom
+
+
+@numba.njit(cache=True, nogil=True, inline='always')
+def _height_of(x, y, z, elevation, weight, full, i0, j0, cols, scale):
+    """(h float32, valid) of one point: z minus the interpolated elevation; where a stencil
+    has centres without ground, the elevation renormalised over those that have it. (The
+    coordinates as scalars: a row view per point costs ~5x the arithmetic.)"""
+    i, j, tx, ty = _cell_of(x, y, scale)
+    f = (j - j0) * cols + (i - i0)
+    value = _interpolate(elevation, f, cols, tx, ty)
+    if full[f]:
+        return np.float32(z) - value, True
+    denominator = _interpolate(weight, f, cols, tx, ty)
+    if denominator > np.float32(1e-6):
+        return np.float32(z - value / denominator), True
+    return np.float32(np.nan), False
+
+
+@numba.njit(cache=True, nogil=True)
+def _heights(points, elevation, weight, full, i0, j0, cols, scale):
+    h = np.empty(points.shape[0], np.float32)
+    valid = np.empty(points.shape[0], np.bool_)
+    for p in range(points.shape[0]):
+        h[p], valid[p] = _height_of(
+            points[p, 0], points[p, 1], points[p, 2], elevation, weight, full, i0, j0, cols, scale
         )
-        partial = np.flatnonzero(~full.ravel()[flat])
-        sub = flat[partial]
-        numerator = _bilinear(_stencils(grid, cols), sub, tx[partial], ty[partial])
-        weights = grid_valid.astype(np.float32).ravel()
-        denominator = _bilinear(_stencils(weights, cols), sub, tx[partial], ty[partial])
-        ok = denominator > 1e-6
-        h[partial] = np.where(
-            ok, points[partial, 2] - numerator / np.where(ok, denominator, 1), np.nan
-        )
-        valid[partial] = ok
     return h, valid
 
 
 @numba.njit(cache=True, nogil=True)
-def _point_cells(points, scale):
-    """Each point's terrain cell (ci, cj) int64 (the centre at its lower left) and its place
-    in it (tx, ty) float32 in [0, 1), plus the (i, j) minima and maxima of the cells. The
-    arithmetic is float32, as the interpolation: positions to ~4 um at 30 m."""
+def _band(points, skip, elevation, weight, full, i0, j0, cols, scale, h_min, h_max):
+    """The selection without branches on the data (a mispredicted branch per point cost
+    more than the arithmetic): every row is written at the next free place, which only
+    advances for a band row."""
     n = points.shape[0]
-    ci = np.empty(n, np.int64)
-    cj = np.empty(n, np.int64)
-    tx = np.empty(n, np.float32)
-    ty = np.empty(n, np.float32)
-    low = np.array([2**62, 2**62], np.int64)
-    high = np.array([-(2**62), -(2**62)], np.int64)
-    half = np.float32(0.5)
+    out = np.empty((n + 1, 3), points.dtype)
+    raw_z = np.empty(n + 1, points.dtype)
+    kept = 0
+    valid = 0
+    highest = np.float32(-np.inf)
     for p in range(n):
-        u = np.float32(points[p, 0]) * scale - half
-        v = np.float32(points[p, 1]) * scale - half
-        fu = np.floor(u)
-        fv = np.floor(v)
-        tx[p] = u - fu
-        ty[p] = v - fv
-        i = np.int64(fu)
-        j = np.int64(fv)
-        ci[p] = i
-        cj[p] = j
-        low[0] = min(low[0], i)
-        low[1] = min(low[1], j)
-        high[0] = max(high[0], i)
-        high[1] = max(high[1], j)
-    return ci, cj, tx, ty, low, high
-
-
-@numba.njit(cache=True, nogil=True)
-def _flat_cells(ci, cj, i0, j0, cols, needed):
-    """Flat grid index (M,) int64 of each point's cell; marks those cells in ``needed``."""
-    flat = np.empty(ci.shape[0], np.int64)
-    for p in range(ci.shape[0]):
-        f = (cj[p] - j0) * cols + (ci[p] - i0)
-        flat[p] = f
-        needed[f] = True
-    return flat
-
-
-@numba.njit(cache=True, nogil=True)
-def _heights_above(grid, cols, flat, tx, ty, points):
-    """z - the bilinear interpolation of the flat float32 ``grid`` at each point (M,)
-    float32, in the order of :func:`_bilinear`."""
-    h = np.empty(flat.shape[0], np.float32)
-    for p in range(flat.shape[0]):
-        f = flat[p]
-        v00, v10 = grid[f], grid[f + 1]
-        v01, v11 = grid[f + cols], grid[f + cols + 1]
-        bottom = (v10 - v00) * tx[p] + v00
-        top = (v11 - v01) * tx[p] + v01
-        h[p] = np.float32(points[p, 2]) - ((top - bottom) * ty[p] + bottom)
-    return h
+        x, y, z = points[p, 0], points[p, 1], points[p, 2]
+        h, ok = _height_of(x, y, z, elevation, weight, full, i0, j0, cols, scale)
+        ok = ok & ~skip[p]
+        valid += ok
+        highest = max(highest, h if ok else np.float32(-np.inf))
+        out[kept, 0] = x
+        out[kept, 1] = y
+        out[kept, 2] = h
+        raw_z[kept] = z
+        kept += ok & (h > h_min) & (h < h_max)
+    if valid == 0:
+        highest = np.float32(np.nan)
+    return out[:kept], raw_z[:kept], valid, highest
 
 
 def warm_up() -> None:
     """Compile (or load from numba's cache) the per-point kernels, float32 and float64."""
+    config = HeightConfig()
     for dtype in (np.float32, np.float64):
-        ci, cj, tx, ty, _, _ = _point_cells(np.zeros((1, 3), dtype), np.float32(1.0))
-        flat = _flat_cells(ci, cj, -1, -1, 3, np.zeros(9, bool))
-        _heights_above(np.zeros(9, np.float32), 3, flat, tx, ty, np.zeros((1, 3), dtype))
-
-
-def _stencils(values: np.ndarray, cols: int) -> np.ndarray:
-    """The values at each cell's four centres, (H*W, 4): v00, v10, v01, v11 of a flat grid.
-
-    One gather of a 16-byte row per point instead of four scattered ones (the grid is small,
-    the points are many). Rows past the grid's end (never used by a point) hold zeros.
-    """
-    size = len(values)
-    padded = np.zeros(size + cols + 1, dtype=values.dtype)
-    padded[:size] = values
-    stencils = np.empty((size, 4), dtype=values.dtype)
-    stencils[:, 0] = values
-    stencils[:, 1] = padded[1 : size + 1]
-    stencils[:, 2] = padded[cols : size + cols]
-    stencils[:, 3] = padded[cols + 1 : size + cols + 1]
-    return stencils
-
-
-def _bilinear(
-    stencils: np.ndarray, flat: np.ndarray, tx: np.ndarray, ty: np.ndarray
-) -> np.ndarray:
-    """Bilinear interpolation in cell ``flat`` + (tx, ty) of a grid's :func:`_stencils`."""
-    corners = stencils.take(flat, axis=0)
-    # v00 + tx (v10 - v00), v01 + tx (v11 - v01), then between them along ty; in place.
-    bottom = np.subtract(corners[:, 1], corners[:, 0])
-    bottom *= tx
-    bottom += corners[:, 0]
-    top = np.subtract(corners[:, 3], corners[:, 2])
-    top *= tx
-    top += corners[:, 2]
-    top -= bottom
-    top *= ty
-    top += bottom
-    return top
+        points = np.array([[0.0, 0.0, 2.0], [1.0, 1.0, 0.0]], dtype)
+        skip = np.array([False, True])
+        heights_terrain(points[:1], points[1:], config)
+        band_rows(points, skip, terrain_grid(points, points[1:], config, skip), 1.0, 6.0)
 
 
 def _grid_elevation(

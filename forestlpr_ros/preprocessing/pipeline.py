@@ -11,9 +11,12 @@ Stages, each timed in :attr:`PreprocessResult.timings_ms` (milliseconds, wall cl
               cloth ground segmentation (:mod:`.ground`: the grid cloth, or the CSF
               library); fewer than ``min_ground_points``
               ground points raise :class:`BadPointCloud`.
-``height``    h = z - ground elevation for the non-ground points (:mod:`.height`); points
-              without ground within R_max are dropped.
-``band``      keep h_min < h < h_max; nothing left raises :class:`BadPointCloud`.
+``height``    the ground elevation for h = z - elevation at the non-ground points
+              (:mod:`.height`; for the default ``terrain`` method its grid, for ``exact``
+              every point's h).
+``band``      h of each non-ground point (``terrain``) and the points with
+              h_min < h < h_max; points without ground within R_max are dropped; none
+              left raises :class:`BadPointCloud`.
 ``total``     all of the above.
 
 Every check happens before the C++ code of CSF sees the data, so bad input is a clear error
@@ -33,7 +36,7 @@ from forestlpr_ros.errors import BadPointCloud
 from forestlpr_ros.preprocessing import denoise, ground, height
 from forestlpr_ros.preprocessing.denoise import outlier_mask
 from forestlpr_ros.preprocessing.ground import segment_ground
-from forestlpr_ros.preprocessing.height import normalise_heights
+from forestlpr_ros.preprocessing.height import band_rows, heights_exact, terrain_grid
 
 logger = logging.getLogger(__name__)
 
@@ -150,32 +153,35 @@ class Preprocessor:
             )
 
         start = time.perf_counter()
-        above = _rows(xyz, ~segmentation.mask)
-        h, valid = normalise_heights(above, ground, config.height)
-        counts['height'] = int(valid.sum())
-        timings['height'] = _ms(start)
-        if len(above) and not valid.any():
+        if config.height.method == 'terrain':
+            grid = terrain_grid(xyz, ground, config.height, skip=segmentation.mask)
+            timings['height'] = _ms(start)
+            start = time.perf_counter()
+            if grid is None:
+                out, band_z, valid, highest = np.zeros((0, 3), xyz.dtype), None, 0, np.nan
+            else:
+                out, band_z, valid, highest = band_rows(
+                    xyz, segmentation.mask, grid, config.h_min, config.h_max
+                )
+        else:
+            above = _rows(xyz, ~segmentation.mask)
+            h, valid_rows = heights_exact(above, ground, config.height)
+            timings['height'] = _ms(start)
+            start = time.perf_counter()
+            out, band_z, valid, highest = _band_rows(above, h, valid_rows, config)
+        timings['band'] = _ms(start)
+        counts['height'] = valid
+        counts['band'] = len(out)
+        non_ground = len(xyz) - len(ground)
+        if non_ground and not valid:
             raise BadPointCloud(
                 f'no ground within radius_max={config.height.radius_max!r} m of any of the '
-                f'{len(above)} non-ground points'
+                f'{non_ground} non-ground points'
             )
-
-        start = time.perf_counter()
-        with np.errstate(invalid='ignore'):
-            keep = valid & (h > config.h_min) & (h < config.h_max)
-        # Indices once, for the rows and for h (a gather beats a second boolean pass).
-        kept = np.flatnonzero(keep)
-        out = _take_rows(above, kept)
-        band_z = out[:, 2].copy()
-        out[:, 2] = h.take(kept)
-        counts['band'] = len(out)
-        timings['band'] = _ms(start)
         if len(out) == 0:
-            highest = float(np.nanmax(h)) if valid.any() else float('nan')
             raise BadPointCloud(
                 f'no points between h_min={config.h_min!r} m and h_max={config.h_max!r} m '
-                f'above the ground ({int(valid.sum())} non-ground points, highest '
-                f'h = {highest:.3g} m)'
+                f'above the ground ({valid} non-ground points, highest h = {highest:.3g} m)'
             )
         timings['total'] = _ms(begin)
         return PreprocessResult(
@@ -187,6 +193,23 @@ class Preprocessor:
             raise BadPointCloud(
                 f'too few points {where}: {count}, need min_points={self.config.min_points!r}'
             )
+
+
+def _band_rows(
+    above: np.ndarray, h: np.ndarray, valid: np.ndarray, config: PreprocessConfig
+) -> tuple[np.ndarray, np.ndarray, int, float]:
+    """The band's rows of ``above`` with z replaced by ``h`` (the exact method's selection;
+    the terrain method's is :func:`.height.band_rows`), their raw z, the valid count and
+    the highest valid h."""
+    with np.errstate(invalid='ignore'):
+        keep = valid & (h > config.h_min) & (h < config.h_max)
+    # Indices once, for the rows and for h (a gather beats a second boolean pass).
+    kept = np.flatnonzero(keep)
+    out = _take_rows(above, kept)
+    band_z = out[:, 2].copy()
+    out[:, 2] = h.take(kept)
+    highest = float(np.nanmax(h[valid])) if valid.any() else float('nan')
+    return out, band_z, int(valid.sum()), highest
 
 
 def _rows(points: np.ndarray, mask: np.ndarray) -> np.ndarray:
