@@ -39,57 +39,74 @@ def voxel_neighbour_counts(points: np.ndarray, voxel_size: float) -> np.ndarray:
     sorted list of occupied cells (slower, same result).
     """
     blocks = _block_counts(points, voxel_size)
-    return blocks.astype(np.int32) - np.int32(1)
+    return blocks - np.int32(1)
 
 
 def _block_counts(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """Points (N,) int32 in the 3x3x3 cell block around each point, itself included."""
     if len(points) == 0:
         return np.zeros(0, dtype=np.int32)
-    ijk, dims = _cell_indices(np.ascontiguousarray(points), float(voxel_size))
-    if int(np.prod(dims)) > _MAX_CELLS:
-        # the flat index of (i + 1, j + 1, k + 1): an empty border on both sides
-        flat = ((ijk[:, 0] + 1) * dims[1] + ijk[:, 1] + 1) * dims[2] + ijk[:, 2] + 1
-        return _sparse_block_counts(flat, dims)
-    return _dense_block_counts(ijk, dims)
+    return _counts_with_histogram(points, voxel_size)[0]
 
 
 @numba.njit(cache=True, nogil=True)
-def _cell_indices(points, voxel_size):
-    """(N,3) int64 cell indices ``int((c - min(c)) / voxel_size)`` per axis (in float64, as
-    numpy would compute them) and the grid's dims (largest index + 3: an empty border)."""
-    n = points.shape[0]
-    low = np.full(3, np.inf)
-    for i in range(n):
-        for a in range(3):
-            low[a] = min(low[a], np.float64(points[i, a]))
+def _grid_of(points, voxel_size):
+    """The grid's origin (3,) float64, the points' minima, and its dims (3,) int64: the
+    largest cell index ``int((c - min(c)) / voxel_size)`` (float64, as numpy would compute
+    it) + 3 per axis, an empty border on both sides. The largest index is the index of the
+    largest coordinate (it never decreases as a coordinate grows)."""
+    x_low = x_high = points[0, 0]
+    y_low = y_high = points[0, 1]
+    z_low = z_high = points[0, 2]
+    for i in range(1, points.shape[0]):
+        x_low, x_high = min(x_low, points[i, 0]), max(x_high, points[i, 0])
+        y_low, y_high = min(y_low, points[i, 1]), max(y_high, points[i, 1])
+        z_low, z_high = min(z_low, points[i, 2]), max(z_high, points[i, 2])
+    low = np.array([x_low, y_low, z_low], np.float64)
+    high = np.array([x_high, y_high, z_high], np.float64)
     scale = 1.0 / voxel_size
-    ijk = np.empty((n, 3), np.int64)
-    top = np.zeros(3, np.int64)
-    for i in range(n):
-        for a in range(3):
-            cell = np.int64((np.float64(points[i, a]) - low[a]) * scale)
-            ijk[i, a] = cell
-            top[a] = max(top[a], cell)
-    return ijk, top + 3
+    dims = np.empty(3, np.int64)
+    for a in range(3):
+        dims[a] = np.int64((high[a] - low[a]) * scale) + 3
+    return low, dims
 
 
 @numba.njit(cache=True, nogil=True)
-def _dense_block_counts(ijk, dims):
-    """Block counts on a dense occupancy grid; each occupied cell's 27-cell sum is computed
-    once, by its first point (a 60 m submap at 0.5 m: ~1M cells, a tenth occupied)."""
-    n = ijk.shape[0]
+def _flat_cells(points, low, voxel_size, dims):
+    """Each point's flat cell index (N,) int64 in the bordered grid: (i+1, j+1, k+1)."""
+    scale = 1.0 / voxel_size
+    flat = np.empty(points.shape[0], np.int64)
+    for p in range(points.shape[0]):
+        i = np.int64((np.float64(points[p, 0]) - low[0]) * scale)
+        j = np.int64((np.float64(points[p, 1]) - low[1]) * scale)
+        k = np.int64((np.float64(points[p, 2]) - low[2]) * scale)
+        flat[p] = ((i + 1) * dims[1] + j + 1) * dims[2] + k + 1
+    return flat
+
+
+@numba.njit(cache=True, nogil=True)
+def _dense_block_counts(points, low, voxel_size, dims):
+    """Block counts (N,) int32 on a dense occupancy grid, and their histogram; each
+    occupied cell's 27-cell sum is computed once, by its first point (a 60 m submap at
+    0.5 m: ~1M cells, a tenth occupied)."""
+    n = points.shape[0]
+    scale = 1.0 / voxel_size
     d1, d2 = dims[1], dims[2]
     occupancy = np.zeros(dims[0] * d1 * d2, np.int32)
-    flat = np.empty(n, np.int64)
-    for i in range(n):
-        cell = ((ijk[i, 0] + 1) * d1 + ijk[i, 1] + 1) * d2 + ijk[i, 2] + 1
-        flat[i] = cell
+    flat = np.empty(n, np.int32)
+    for p in range(n):
+        i = np.int64((np.float64(points[p, 0]) - low[0]) * scale)
+        j = np.int64((np.float64(points[p, 1]) - low[1]) * scale)
+        k = np.int64((np.float64(points[p, 2]) - low[2]) * scale)
+        cell = ((i + 1) * d1 + j + 1) * d2 + k + 1
+        flat[p] = cell
         occupancy[cell] += 1
     block = np.full(occupancy.shape[0], -1, np.int32)
     out = np.empty(n, np.int32)
-    for i in range(n):
-        cell = flat[i]
+    histogram = np.zeros(n + 1, np.int64)
+    largest = 0
+    for p in range(n):
+        cell = np.int64(flat[p])
         total = block[cell]
         if total < 0:
             total = 0
@@ -98,14 +115,20 @@ def _dense_block_counts(ijk, dims):
                     middle = cell + di + dj
                     total += occupancy[middle - 1] + occupancy[middle] + occupancy[middle + 1]
             block[cell] = total
-        out[i] = total
-    return out
+        out[p] = total
+        histogram[total] += 1
+        largest = max(largest, total)
+    return out, histogram[: largest + 1]
 
 
 def warm_up() -> None:
     """Compile (or load from numba's cache) the kernels now, for float32 and float64 points."""
+    config = DenoiseConfig()
     for dtype in (np.float32, np.float64):
-        _block_counts(np.zeros((2, 3), dtype), 0.5)
+        points = np.zeros((3, 3), dtype)
+        points[2] = 10.0
+        remove_outliers(points, config)
+        _rows_counted_at_least(points, np.arange(3, dtype=np.int32), 1)
 
 
 def _sparse_block_counts(flat: np.ndarray, dims: np.ndarray) -> np.ndarray:
@@ -141,19 +164,8 @@ def voxel_outlier_mask(
     """Keep mask (N,) bool of SOR on the voxel-grid k-NN distance estimate (module doc)."""
     if len(points) == 0:
         return np.zeros(0, dtype=bool)
-    # n(p) + 1: the block's points including p.
-    blocks = _block_counts(points, voxel_size)
-    # d(n) takes one value per distinct count: mean and std over the histogram of counts
-    # (a few hundred values) instead of over every point; d falls with n, so the kept
-    # points are those with a count of at least the smallest n whose d(n) is in range.
-    histogram = np.bincount(blocks)
-    present = np.flatnonzero(histogram)  # n + 1
-    frequency = histogram[present].astype(np.float64)
-    distance = 3.0 * voxel_size * np.cbrt((neighbors + 1.0) / present)
-    mean = np.dot(frequency, distance) / len(blocks)
-    std = np.sqrt(max(np.dot(frequency, (distance - mean) ** 2) / len(blocks), 0.0))
-    kept = present[distance <= mean + std_ratio * std]
-    return blocks >= (kept.min() if len(kept) else histogram.size)
+    blocks, histogram = _counts_with_histogram(points, voxel_size)
+    return blocks >= _least_kept_count(histogram, len(blocks), neighbors, std_ratio, voxel_size)
 
 
 def outlier_mask(points: np.ndarray, config: DenoiseConfig) -> np.ndarray:
@@ -163,3 +175,64 @@ def outlier_mask(points: np.ndarray, config: DenoiseConfig) -> np.ndarray:
     if config.method == 'statistical':
         return statistical_outlier_mask(points, config.neighbors, config.std_ratio)
     return voxel_outlier_mask(points, config.neighbors, config.std_ratio, config.voxel_size)
+
+
+def remove_outliers(points: np.ndarray, config: DenoiseConfig) -> np.ndarray:
+    """The rows of ``points`` (N,3) that :func:`outlier_mask` keeps, in order (``points``
+    itself when all are kept). The voxel method selects them in one compiled pass over
+    its counts instead of through a mask."""
+    if not config.enabled or len(points) == 0:
+        return points
+    if config.method == 'statistical':
+        keep = statistical_outlier_mask(points, config.neighbors, config.std_ratio)
+        return points if keep.all() else points[keep]
+    blocks, histogram = _counts_with_histogram(points, config.voxel_size)
+    least = _least_kept_count(
+        histogram, len(blocks), config.neighbors, config.std_ratio, config.voxel_size
+    )
+    if int(blocks.min()) >= least:
+        return points
+    return _rows_counted_at_least(np.ascontiguousarray(points), blocks, least)
+
+
+def _counts_with_histogram(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """n(p) + 1 per point (the block's points including p, (N,) int32) and their
+    histogram (how many points have each count)."""
+    points = np.ascontiguousarray(points)
+    low, dims = _grid_of(points, float(voxel_size))
+    if int(np.prod(dims)) > _MAX_CELLS:
+        blocks = _sparse_block_counts(_flat_cells(points, low, float(voxel_size), dims), dims)
+        return blocks, np.bincount(blocks)
+    return _dense_block_counts(points, low, float(voxel_size), dims)
+
+
+def _least_kept_count(
+    histogram: np.ndarray, count: int, neighbors: int, std_ratio: float, voxel_size: float
+) -> int:
+    """The smallest block count a kept point has (the module doc's rule).
+
+    d(n) takes one value per distinct count: mean and std over the histogram of counts
+    (a few hundred values) instead of over every point; d falls with n, so the kept points
+    are those with a count of at least the smallest n whose d(n) is in range (none kept:
+    one more than any count).
+    """
+    present = np.flatnonzero(histogram)  # n + 1
+    frequency = histogram[present].astype(np.float64)
+    distance = 3.0 * voxel_size * np.cbrt((neighbors + 1.0) / present)
+    mean = np.dot(frequency, distance) / count
+    std = np.sqrt(max(np.dot(frequency, (distance - mean) ** 2) / count, 0.0))
+    kept = present[distance <= mean + std_ratio * std]
+    return int(kept.min()) if len(kept) else int(present[-1]) + 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _rows_counted_at_least(points, blocks, least):
+    """The rows whose block count is at least ``least``, in order, without a branch per
+    row (each is written at the next free place, which advances only for a kept one)."""
+    out = np.empty((points.shape[0] + 1, points.shape[1]), points.dtype)
+    kept = 0
+    for p in range(points.shape[0]):
+        for c in range(points.shape[1]):
+            out[kept, c] = points[p, c]
+        kept += blocks[p] >= least
+    return out[:kept]

@@ -34,7 +34,7 @@ import numpy as np
 from forestlpr_ros.config import PreprocessConfig
 from forestlpr_ros.errors import BadPointCloud
 from forestlpr_ros.preprocessing import denoise, ground, height
-from forestlpr_ros.preprocessing.denoise import outlier_mask
+from forestlpr_ros.preprocessing.denoise import remove_outliers
 from forestlpr_ros.preprocessing.ground import segment_ground
 from forestlpr_ros.preprocessing.height import band_rows, heights_exact, terrain_grid
 
@@ -133,9 +133,7 @@ class Preprocessor:
         self._require(len(xyz), f'within crop_radius={config.crop_radius!r} m')
 
         start = time.perf_counter()
-        keep = outlier_mask(xyz, config.denoise)
-        if not keep.all():
-            xyz = _rows(xyz, keep)
+        xyz = remove_outliers(xyz, config.denoise)
         counts['denoise'] = len(xyz)
         timings['denoise'] = _ms(start)
         self._require(len(xyz), 'after denoising')
