@@ -41,6 +41,21 @@ def test_neighbours_equal_the_kd_tree(trunks_and_queries, cell, k, bound):
     assert np.isinf(distance).any() and np.isfinite(distance).any()  # both cases exercised
 
 
+@pytest.mark.parametrize('cell', [0.25, 0.5, 1.0])
+@pytest.mark.parametrize('distance', [0.05, 0.2, 0.5, 1.0])
+def test_any_within_is_the_nearest_distance_test(trunks_and_queries, cell, distance):
+    points, queries = trunks_and_queries
+    queries = np.concatenate([queries, [[np.nan, 0.0, 0.0]]])
+    grid = NeighbourGrid(points, cell)
+    for bound in (distance * (1 + 1e-9), 2 * distance):
+        nearest = grid.query(queries, k=1, distance_upper_bound=bound)[0]
+        close = grid.any_within(queries, distance, bound)
+        np.testing.assert_array_equal(close, nearest <= distance)
+        assert close.any() and not close.all()
+    with pytest.raises(ValueError, match='distance_upper_bound'):
+        grid.any_within(queries, distance, np.inf)
+
+
 def test_nothing_within_the_bound_reads_as_the_kd_tree_does():
     grid = NeighbourGrid(np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]]), 0.5)
     distance, index = grid.query(np.array([[5.0, 0.0, 0.0]]), k=1, distance_upper_bound=1.0)

@@ -793,14 +793,20 @@ class GeometricVerifier:
     ) -> np.ndarray:
         """(T, F) distance of each point of the match's band sample, moved into the query
         frame by inv(each transform), to the query's nearest point (inf beyond ``bound``):
-        one KD-tree search for all of them, on every worker."""
+        one search for all of them, on every worker."""
+        moved = self._moved_band(match, transforms)
+        gaps = self._tree(query).query(moved, k=1, distance_upper_bound=bound)[0]
+        return gaps.reshape(len(transforms), -1)
+
+    def _moved_band(self, match: SubmapGeometry, transforms: Sequence[np.ndarray]) -> np.ndarray:
+        """(T * F, 3) the match's band sample moved into the query frame by inv(each
+        transform), transform after transform."""
         band = self._fitness_sample(match)
         moved = []
         for transform in transforms:
             query_T_match = np.linalg.inv(transform)
             moved.append(band @ query_T_match[:3, :3].T + query_T_match[:3, 3])
-        gaps = self._tree(query).query(np.concatenate(moved), k=1, distance_upper_bound=bound)[0]
-        return gaps.reshape(len(transforms), len(band))
+        return np.concatenate(moved)
 
     def _band_fitness(
         self, query: SubmapGeometry, match: SubmapGeometry, transform: np.ndarray
@@ -842,14 +848,16 @@ class GeometricVerifier:
     def _fitness_only(
         self, query: SubmapGeometry, match: SubmapGeometry, transforms: Sequence[np.ndarray]
     ) -> np.ndarray:
-        """(T,) the fitness of :meth:`_band_fitness` alone at each transform: the KD-tree
-        search stops at ``fitness_distance`` instead of ``icp_max_distance`` (no RMSE
-        needed), 2-3x faster."""
+        """(T,) the fitness of :meth:`_band_fitness` alone at each transform: whether each
+        moved point has a query point within ``fitness_distance``, without finding the
+        nearest (no RMSE needed), several times faster."""
         distance = self.config.fitness_distance
-        gap = self._band_gaps(query, match, transforms, distance * (1 + 1e-9))
-        if not gap.shape[1]:
+        size = len(self._fitness_sample(match))
+        if not size:
             return np.zeros(len(transforms))
-        return np.mean(gap <= distance, axis=1)
+        moved = self._moved_band(match, transforms)
+        close = self._tree(query).any_within(moved, distance, distance * (1 + 1e-9))
+        return np.mean(close.reshape(len(transforms), size), axis=1)
 
     def _quality(
         self, query: SubmapGeometry, match: SubmapGeometry, transform: np.ndarray

@@ -234,6 +234,66 @@ def _knn(points, starts, order, origin, cell, shape, queries, k, bound):
 
 
 @numba.njit(cache=True, nogil=True)
+def _any_within(points, starts, origin, cell, shape, queries, bound, distance):
+    """(M,) bool: whether some point lies strictly within ``bound`` of each query and at
+    most ``distance`` from it (the test :meth:`NeighbourGrid.query` answers with the
+    nearest's distance), stopping at the first such point (shells as :func:`_knn`)."""
+    m = queries.shape[0]
+    nx, ny, nz = shape[0], shape[1], shape[2]
+    hit = np.zeros(m, np.bool_)
+    bound2 = bound * bound
+    for q in range(m):
+        qx, qy, qz = queries[q, 0], queries[q, 1], queries[q, 2]
+        if not (math.isfinite(qx) and math.isfinite(qy) and math.isfinite(qz)):
+            continue
+        fx = (qx - origin[0]) / cell
+        fy = (qy - origin[1]) / cell
+        fz = (qz - origin[2]) / cell
+        x0 = max(int(math.floor(fx - bound / cell)), 0)
+        x1 = min(int(math.floor(fx + bound / cell)), nx - 1)
+        y0 = max(int(math.floor(fy - bound / cell)), 0)
+        y1 = min(int(math.floor(fy + bound / cell)), ny - 1)
+        z0 = max(int(math.floor(fz - bound / cell)), 0)
+        z1 = min(int(math.floor(fz + bound / cell)), nz - 1)
+        if x0 > x1 or y0 > y1 or z0 > z1:
+            continue
+        cx, cy, cz = int(math.floor(fx)), int(math.floor(fy)), int(math.floor(fz))
+        reach = max(cx - x0, x1 - cx, cy - y0, y1 - cy, cz - z0, z1 - cz)
+        found = False
+        for r in range(reach + 1):
+            for ix in range(max(cx - r, x0), min(cx + r, x1) + 1):
+                edge_x = abs(ix - cx) == r
+                for iy in range(max(cy - r, y0), min(cy + r, y1) + 1):
+                    base = (ix * ny + iy) * nz
+                    if edge_x or abs(iy - cy) == r:
+                        first, last, step = max(cz - r, z0), min(cz + r, z1), 1
+                    else:
+                        first, last, step = cz - r, cz + r, 2 * r
+                    for iz in range(first, last + 1, step):
+                        if not z0 <= iz <= z1:
+                            continue
+                        key = base + iz
+                        for s in range(starts[key], starts[key + 1]):
+                            dx = points[s, 0] - qx
+                            dy = points[s, 1] - qy
+                            dz = points[s, 2] - qz
+                            d2 = dx * dx + dy * dy + dz * dz
+                            if d2 < bound2 and math.sqrt(d2) <= distance:
+                                found = True
+                                break
+                        if found:
+                            break
+                    if found:
+                        break
+                if found:
+                    break
+            if found:
+                break
+        hit[q] = found
+    return hit
+
+
+@numba.njit(cache=True, nogil=True)
 def least_variance_directions(points, nearest, valid):
     """(U,3) unit direction of least variance of each neighbourhood: the rows
     ``points[nearest[u]]`` where ``valid[u]`` (a surface normal, up to sign).
@@ -357,11 +417,37 @@ class NeighbourGrid:
             return distance[:, 0], index[:, 0]
         return distance, index
 
+    def any_within(
+        self, queries: np.ndarray, distance: float, distance_upper_bound: float
+    ) -> np.ndarray:
+        """(M,) bool: ``query(queries, 1, distance_upper_bound)[0] <= distance``, answered
+        without finding the nearest (the search of a query stops at its first such
+        point: 2-3x faster where most queries have one)."""
+        if not (0 < distance_upper_bound < np.inf):
+            raise ValueError('NeighbourGrid.any_within: distance_upper_bound must be finite, > 0')
+        queries = np.ascontiguousarray(np.asarray(queries, dtype=np.float64).reshape(-1, 3))
+
+        def search(start: int, stop: int) -> np.ndarray:
+            return _any_within(
+                self._ordered,
+                self._starts,
+                self.origin,
+                self.cell,
+                self.shape,
+                queries[start:stop],
+                float(distance_upper_bound),
+                float(distance),
+            )
+
+        parts = run_in_parts(search, len(queries), len(queries) // SPLIT_QUERIES)
+        return np.concatenate(parts) if parts else np.zeros(0, dtype=bool)
+
 
 def warm_up() -> None:
     """Compile (or load from numba's cache) every kernel now, on tiny inputs: a node does
     this while starting, so its first submap does not pay seconds of compilation."""
     grid = NeighbourGrid(np.zeros((2, 3)), 0.5)
     grid.query(np.zeros((1, 3)), k=1, distance_upper_bound=1.0)
+    grid.any_within(np.zeros((1, 3)), 0.5, 1.0)
     voxel_downsample(np.zeros((2, 4)), 0.3)
     least_variance_directions(np.eye(3), np.zeros((1, 3), np.int64), np.ones((1, 3), np.bool_))
