@@ -173,6 +173,22 @@ def _scan_cell(points, starts, order, key, qx, qy, qz, bound2, k, found, distanc
     return found
 
 
+@numba.njit(cache=True, nogil=True, inline='always')
+def _search_box(qx, qy, qz, origin, cell, shape, bound):
+    """A query's position in cells (fx, fy, fz) and the cells its bound reaches, clipped to
+    the grid: x0..x1, y0..y1, z0..z1 (empty where x0 > x1 etc.)."""
+    fx = (qx - origin[0]) / cell
+    fy = (qy - origin[1]) / cell
+    fz = (qz - origin[2]) / cell
+    x0 = max(int(math.floor(fx - bound / cell)), 0)
+    x1 = min(int(math.floor(fx + bound / cell)), shape[0] - 1)
+    y0 = max(int(math.floor(fy - bound / cell)), 0)
+    y1 = min(int(math.floor(fy + bound / cell)), shape[1] - 1)
+    z0 = max(int(math.floor(fz - bound / cell)), 0)
+    z1 = min(int(math.floor(fz + bound / cell)), shape[2] - 1)
+    return fx, fy, fz, x0, x1, y0, y1, z0, z1
+
+
 @numba.njit(cache=True, nogil=True)
 def _knn(points, starts, order, origin, cell, shape, queries, k, bound):
     """(M,k) distances and indices of the k nearest points within ``bound`` (see module).
@@ -183,7 +199,7 @@ def _knn(points, starts, order, origin, cell, shape, queries, k, bound):
     """
     m = queries.shape[0]
     n = points.shape[0]
-    nx, ny, nz = shape[0], shape[1], shape[2]
+    ny, nz = shape[1], shape[2]
     distance = np.full((m, k), np.inf)
     index = np.full((m, k), n, np.int64)
     bound2 = bound * bound
@@ -191,15 +207,7 @@ def _knn(points, starts, order, origin, cell, shape, queries, k, bound):
         qx, qy, qz = queries[q, 0], queries[q, 1], queries[q, 2]
         if not (math.isfinite(qx) and math.isfinite(qy) and math.isfinite(qz)):
             continue
-        fx = (qx - origin[0]) / cell
-        fy = (qy - origin[1]) / cell
-        fz = (qz - origin[2]) / cell
-        x0 = max(int(math.floor(fx - bound / cell)), 0)
-        x1 = min(int(math.floor(fx + bound / cell)), nx - 1)
-        y0 = max(int(math.floor(fy - bound / cell)), 0)
-        y1 = min(int(math.floor(fy + bound / cell)), ny - 1)
-        z0 = max(int(math.floor(fz - bound / cell)), 0)
-        z1 = min(int(math.floor(fz + bound / cell)), nz - 1)
+        fx, fy, fz, x0, x1, y0, y1, z0, z1 = _search_box(qx, qy, qz, origin, cell, shape, bound)
         if x0 > x1 or y0 > y1 or z0 > z1:
             continue
         cx, cy, cz = int(math.floor(fx)), int(math.floor(fy)), int(math.floor(fz))
@@ -239,22 +247,14 @@ def _any_within(points, starts, origin, cell, shape, queries, bound, distance):
     most ``distance`` from it (the test :meth:`NeighbourGrid.query` answers with the
     nearest's distance), stopping at the first such point (shells as :func:`_knn`)."""
     m = queries.shape[0]
-    nx, ny, nz = shape[0], shape[1], shape[2]
+    ny, nz = shape[1], shape[2]
     hit = np.zeros(m, np.bool_)
     bound2 = bound * bound
     for q in range(m):
         qx, qy, qz = queries[q, 0], queries[q, 1], queries[q, 2]
         if not (math.isfinite(qx) and math.isfinite(qy) and math.isfinite(qz)):
             continue
-        fx = (qx - origin[0]) / cell
-        fy = (qy - origin[1]) / cell
-        fz = (qz - origin[2]) / cell
-        x0 = max(int(math.floor(fx - bound / cell)), 0)
-        x1 = min(int(math.floor(fx + bound / cell)), nx - 1)
-        y0 = max(int(math.floor(fy - bound / cell)), 0)
-        y1 = min(int(math.floor(fy + bound / cell)), ny - 1)
-        z0 = max(int(math.floor(fz - bound / cell)), 0)
-        z1 = min(int(math.floor(fz + bound / cell)), nz - 1)
+        fx, fy, fz, x0, x1, y0, y1, z0, z1 = _search_box(qx, qy, qz, origin, cell, shape, bound)
         if x0 > x1 or y0 > y1 or z0 > z1:
             continue
         cx, cy, cz = int(math.floor(fx)), int(math.floor(fy)), int(math.floor(fz))
