@@ -59,9 +59,10 @@ class DenoiseConfig:
 class CSFConfig:
     """Cloth ground segmentation (CSF's settings, paper resolution).
 
-    ``method='grid'`` (default): the cloth settled as whole-array operations on the grid of
-    lowest points (preprocessing/cloth.py, a few ms); ``grid_lift`` is how far it may rise
-    per node spacing squared (stiffness: smaller spans trunks and shrubs more stiffly).
+    ``method='grid'`` (default): the cloth settled as a membrane on the grid of lowest
+    points, all nodes updated at once per iteration (preprocessing/cloth.py, ~1.5 ms);
+    ``grid_lift`` is how far it may rise per node spacing squared (stiffness: smaller spans
+    trunks and shrubs more stiffly).
     ``method='library'``: the CSF library's own simulation (the paper's; ~250 ms), kept as
     the reference; ``candidates`` and ``threads`` apply to it only. ``candidates='lowest'``:
     CSF on the lowest point of each cloth cell, then every point classified against that

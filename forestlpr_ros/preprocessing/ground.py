@@ -1,9 +1,9 @@
 """Ground segmentation with a cloth: the grid cloth (default) or the CSF library (reference).
 
-``method='grid'`` (the default) settles the cloth on CSF's grid with whole-array operations
-(:mod:`.cloth`) and classifies every point by CSF's rule at its node; what follows describes
-the library, ``method='library'``, which stays the reference the grid cloth is measured
-against (``forestlpr bench preprocess``, test/test_ground_grid.py).
+``method='grid'`` (the default) settles the cloth on CSF's grid as a membrane, all nodes at
+once per iteration (:mod:`.cloth`), and classifies every point by CSF's rule at its node;
+what follows describes the library, ``method='library'``, which stays the reference the
+grid cloth is measured against (``forestlpr bench preprocess``, test/test_ground_grid.py).
 
 The paper uses CSF's standard settings except ``cloth_resolution = 0.3`` (official code:
 bSloopSmooth=True, rigidness=3, time_step=0.65, class_threshold=0.5, 500 iterations; the
