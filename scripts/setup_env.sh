@@ -30,11 +30,12 @@ echo '>> installing pinned dependencies (requirements.txt)'
 "$VENV/bin/python" -c 'import torch, open3d, CSF, faiss, rclpy, rosbags, map_closures
 from forestlpr_ros.model.timm_compat import import_timm; import_timm()' \
   || { echo 'dependency check failed' >&2; exit 1; }
-# Compile the numba kernels (verification, denoising) once into their cache (tens of seconds
-# on a 2-core machine), so the first node, test or demo only loads them.
+# Compile the numba kernels (verification, preprocessing, BEV) once into their cache (tens
+# of seconds on a 2-core machine), so the first node, test or demo only loads them.
 echo '>> compiling the numba kernels'
 "$VENV/bin/python" -c 'from forestlpr_ros.loop_closure import voxels; voxels.warm_up()
-from forestlpr_ros.preprocessing import denoise; denoise.warm_up()
-from forestlpr_ros.preprocessing import height; height.warm_up()' \
+from forestlpr_ros.preprocessing import denoise, ground, height
+denoise.warm_up(); ground.warm_up(); height.warm_up()
+from forestlpr_ros.bev import density; density.warm_up()' \
   || { echo 'numba kernel compilation failed' >&2; exit 1; }
 touch "$VENV/.installed"
