@@ -74,14 +74,20 @@ def _grid_of(points, voxel_size):
 @numba.njit(cache=True, nogil=True)
 def _flat_cells(points, low, voxel_size, dims):
     """Each point's flat cell index (N,) int64 in the bordered grid: (i+1, j+1, k+1)."""
-    scale = 1.0 / voxel_size
     flat = np.empty(points.shape[0], np.int64)
     for p in range(points.shape[0]):
-        i = np.int64((np.float64(points[p, 0]) - low[0]) * scale)
-        j = np.int64((np.float64(points[p, 1]) - low[1]) * scale)
-        k = np.int64((np.float64(points[p, 2]) - low[2]) * scale)
-        flat[p] = ((i + 1) * dims[1] + j + 1) * dims[2] + k + 1
+        flat[p] = _flat_cell(points, p, low, 1.0 / voxel_size, dims[1], dims[2])
     return flat
+
+
+@numba.njit(cache=True, nogil=True, inline='always')
+def _flat_cell(points, p, low, scale, d1, d2):
+    """Point p's cell (i, j, k) = ``int((c - low) * scale)`` per axis (float64), flat in the
+    bordered grid as (i + 1, j + 1, k + 1)."""
+    i = np.int64((np.float64(points[p, 0]) - low[0]) * scale)
+    j = np.int64((np.float64(points[p, 1]) - low[1]) * scale)
+    k = np.int64((np.float64(points[p, 2]) - low[2]) * scale)
+    return ((i + 1) * d1 + j + 1) * d2 + k + 1
 
 
 @numba.njit(cache=True, nogil=True)
@@ -95,10 +101,7 @@ def _dense_block_counts(points, low, voxel_size, dims):
     occupancy = np.zeros(dims[0] * d1 * d2, np.int32)
     flat = np.empty(n, np.int32)
     for p in range(n):
-        i = np.int64((np.float64(points[p, 0]) - low[0]) * scale)
-        j = np.int64((np.float64(points[p, 1]) - low[1]) * scale)
-        k = np.int64((np.float64(points[p, 2]) - low[2]) * scale)
-        cell = ((i + 1) * d1 + j + 1) * d2 + k + 1
+        cell = _flat_cell(points, p, low, scale, d1, d2)
         flat[p] = cell
         occupancy[cell] += 1
     block = np.full(occupancy.shape[0], -1, np.int32)
