@@ -796,7 +796,7 @@ class GeometricVerifier:
         one search for all of them, on every worker."""
         moved = self._moved_band(match, transforms)
         gaps = self._tree(query).query(moved, k=1, distance_upper_bound=bound)[0]
-        return gaps.reshape(len(transforms), -1)
+        return gaps.reshape(len(transforms), len(self._fitness_sample(match)))
 
     def _moved_band(self, match: SubmapGeometry, transforms: Sequence[np.ndarray]) -> np.ndarray:
         """(T * F, 3) the match's band sample moved into the query frame by inv(each
