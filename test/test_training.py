@@ -693,6 +693,33 @@ def test_place_plans_hold_distinct_places_with_positive_views(sequences) -> None
     assert second in closest
 
 
+def test_place_plans_draw_their_places_from_batch_worlds(sequences) -> None:
+    config = tiny_training(loss='multi_similarity', batch_size=3, batch_worlds=1)
+    data = TrainingSet(sequences, config)
+    rng = np.random.default_rng(0)
+    descriptors = rng.normal(size=(len(data), 8)).astype(np.float32)
+    descriptors /= np.linalg.norm(descriptors, axis=1, keepdims=True)
+    drawn = set()
+    for step in range(12):
+        anchors = plan_step(data, config, 1, step, descriptors if step % 2 else None).indices[:, 0]
+        envs = data.env_ids[anchors]
+        # the step's world first; another only once no place of it is apart from the batch's
+        first_other = np.flatnonzero(envs != envs[0])
+        if first_other.size:
+            r = int(first_other[0])
+            world = np.flatnonzero(data.env_ids == envs[0])
+            apart = np.ones(len(data), bool)
+            for a in anchors[:r]:
+                apart &= data.apart_mask(int(a))
+            assert not np.any(apart[np.intersect1d(world, data.queries)])
+        drawn.add(int(envs[0]))
+    assert drawn == {0, 1}  # every environment is drawn at times
+    with pytest.raises(BadConfig, match='batch_worlds needs a pair loss'):
+        tiny_training(batch_worlds=1)
+    with pytest.raises(BadConfig, match='batch_worlds must be >= 0'):
+        tiny_training(loss='multi_similarity', batch_worlds=-1)
+
+
 def test_neighbours_share_batches_and_rank_behind_positives(sequences) -> None:
     from forestlpr_ros.training.data import pair_labels
     from forestlpr_ros.training.loss import (

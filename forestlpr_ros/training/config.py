@@ -80,6 +80,11 @@ class TrainingConfig:
     neighbour_distance: float = 0.0
     neighbour_weight: float = 1.0
     neighbour_margin: float = 0.05
+    # the places of a pair-loss step drawn from this many environments only (0: any). With
+    # places from every world the batch's negatives are almost all other forests, which
+    # teaches which forest, not where in it; from one or two worlds (and negative_distance
+    # of ~8 m) most negatives are other places of the same forest.
+    batch_worlds: int = 0
     # BEV-space augmentation (all off: the shipped recipe). Shifts of up to shift_m metres
     # (the range of positives); a sector of occlusion_deg degrees blanked about the sensor
     # with probability occlusion_probability (a blind sector, people, the robot's body);
@@ -142,6 +147,11 @@ class TrainingConfig:
             'neighbour_distance needs a pair loss (multi_similarity or infonce)',
         )
         _check(self.neighbour_weight >= 0, 'neighbour_weight must be >= 0')
+        _check(self.batch_worlds >= 0, f'batch_worlds must be >= 0, got {self.batch_worlds!r}')
+        _check(
+            not self.batch_worlds or self.loss != 'triplet',
+            'batch_worlds needs a pair loss (multi_similarity or infonce)',
+        )
         _check(self.neighbour_margin >= 0, 'neighbour_margin must be >= 0')
         _check(self.shift_m >= 0, f'shift_m must be >= 0, got {self.shift_m!r}')
         for name in ('occlusion_probability', 'density_dropout', 'slice_jitter'):

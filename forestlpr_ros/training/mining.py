@@ -146,6 +146,15 @@ def plan_triplets(
     return StepPlan(rows, angles, seeds)
 
 
+def _batch_world_mask(data: TrainingSet, worlds: int, rng: np.random.Generator) -> np.ndarray:
+    """(N,) bool: the samples of ``worlds`` environments drawn among those with queries
+    (all samples when ``worlds`` is 0 or covers every such environment)."""
+    candidates = np.unique(data.env_ids[data.queries])
+    if not worlds or worlds >= candidates.size:
+        return np.ones(len(data), bool)
+    return np.isin(data.env_ids, rng.choice(candidates, worlds, replace=False))
+
+
 def plan_places(
     data: TrainingSet,
     config: TrainingConfig,
@@ -160,7 +169,9 @@ def plan_places(
     all places before it, so the batch's places are distinct. Once descriptors exist, every
     second place is drawn among the ``mining_pool`` queries most similar to the previous
     place: the batch then holds hard negative pairs for every anchor's loss, not only random
-    ones. With
+    ones. With ``batch_worlds`` k the places come from k environments drawn for the step
+    (most of the batch's negatives then lie in the same forest; other environments fill in
+    once those hold no place apart from the batch's). With
     ``turn_consistency`` a last column repeats each place's query (its own turn and
     augmentation seed).
     """
@@ -168,9 +179,12 @@ def plan_places(
     places = config.batch_size_of(stage)
     views = config.views_per_place
     rows = np.zeros((places, views), np.int64)
+    worlds = _batch_world_mask(data, config.batch_worlds, rng)
     allowed = np.ones(len(data), bool)
     for r in range(places):
-        candidates = data.queries[allowed[data.queries]]
+        candidates = data.queries[(allowed & worlds)[data.queries]]
+        if candidates.size == 0:
+            candidates = data.queries[allowed[data.queries]]
         if candidates.size == 0:
             candidates = data.queries
         if r % 2 == 1:
