@@ -1,5 +1,6 @@
 """The ForestLPR network: shapes per variant and preset, hand-computed modules, gradients."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -645,3 +646,34 @@ def test_whitening_is_the_identity_until_fitted_and_then_whitens_the_descriptor(
         expected = torch.nn.functional.normalize((plain(slices) - mean) @ matrix.T, dim=-1)
         torch.testing.assert_close(whitened(slices), expected, rtol=0, atol=1e-5)
     assert 'whitening_matrix' in whitened.state_dict()  # saved with the weights
+
+
+def test_the_head_made_parameters_trains_with_the_network_and_saves_as_before(tmp_path):
+    """``training.train_head``: the head's buffers become parameters under the same names,
+    so the descriptor, the state dict and a saved checkpoint are unchanged, and a loss's
+    gradient now reaches the head."""
+    from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
+    from forestlpr_ros.training.trainer import HEAD_TENSORS, head_as_parameters
+
+    common = dict(
+        stem='polar', pooling='rings', ring_spectrum=0.7, ring_spectrum_harmonics=2,
+        ring_spectrum_dim=6, ring_spectrum_reduce=True,
+    )  # fmt: skip
+    fixed = build_model(tiny('single', **common), 5, seed=0).eval()
+    trained = build_model(tiny('single', **common), 5, seed=0).eval()
+    slices = F.avg_pool2d(bev_batch(2, 5, 32), 3, 1, 1) * 5.0
+    assert head_as_parameters(trained) == list(HEAD_TENSORS)
+    assert set(HEAD_TENSORS) <= dict(trained.named_parameters()).keys()
+    assert not set(HEAD_TENSORS) & dict(fixed.named_parameters()).keys()
+    assert trained.state_dict().keys() == fixed.state_dict().keys()
+    with torch.no_grad():
+        torch.testing.assert_close(trained(slices), fixed(slices), rtol=0, atol=0)
+    trained(slices)[:, -6:].sum().backward()
+    assert trained.spectrum_projection.grad is not None
+    assert trained.spectrum_projection.grad.abs().max() > 0
+    config = ForestLPRConfig(model=tiny('single', **common))
+    config = dataclasses.replace(config, bev=dataclasses.replace(config.bev, num_slices=5))
+    save_checkpoint(tmp_path / 'trained.pt', trained, config)
+    loaded = load_checkpoint(tmp_path / 'trained.pt').model.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(slices), fixed(slices), rtol=0, atol=0)

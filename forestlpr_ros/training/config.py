@@ -85,6 +85,9 @@ class TrainingConfig:
     # teaches which forest, not where in it; from one or two worlds (and negative_distance
     # of ~8 m) most negatives are other places of the same forest.
     batch_worlds: int = 0
+    # the spectrum head (its projection, bias and token reduction: buffers fitted on the
+    # frozen network) trained with the network instead of held as it was fitted
+    train_head: bool = False
     # BEV-space augmentation (all off: the shipped recipe). Shifts of up to shift_m metres
     # (the range of positives); a sector of occlusion_deg degrees blanked about the sensor
     # with probability occlusion_probability (a blind sector, people, the robot's body);

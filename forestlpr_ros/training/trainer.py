@@ -112,6 +112,29 @@ class Distributed:
         return cls(dist.get_rank(), dist.get_world_size(), device)
 
 
+# the spectrum head's tensors, fitted on a frozen network (training.spectrum_head) and kept
+# as buffers; ``training.train_head`` trains them with the network
+HEAD_TENSORS = (
+    'spectrum_projection',
+    'spectrum_bias',
+    'spectrum_reduce_weight',
+    'spectrum_reduce_bias',
+)
+
+
+def head_as_parameters(model: torch.nn.Module) -> list[str]:
+    """The spectrum head's buffers of ``model`` made parameters under the same names (the
+    state dict, and so every checkpoint, stays as it was): a network trained under a fixed
+    head moves away from what the head was fitted to. Returns the names made parameters."""
+    made = []
+    for name in HEAD_TENSORS:
+        if name in model._buffers:
+            tensor = model._buffers.pop(name)
+            model.register_parameter(name, torch.nn.Parameter(tensor.detach().clone()))
+            made.append(name)
+    return made
+
+
 def _state_dict_bytes(payload: dict[str, Any]) -> bytes:
     buffer = io.BytesIO()
     torch.save(payload, buffer)
@@ -221,7 +244,10 @@ class Trainer:
         from forestlpr_ros.model.network import build_model
 
         config = self.stage_config(stage)
-        return build_model(config.model, config.bev.num_slices, seed=self.training.seed)
+        model = build_model(config.model, config.bev.num_slices, seed=self.training.seed)
+        if self.training.train_head:
+            head_as_parameters(model)
+        return model
 
     def learning_rate(self, step: int) -> float:
         stage = self.training.stage_of(step)
@@ -234,7 +260,9 @@ class Trainer:
     def _optimizer(self, model: torch.nn.Module) -> torch.optim.Optimizer:
         decay, no_decay = [], []
         for name, parameter in model.named_parameters():
-            if parameter.ndim <= 1 or name.endswith(('pos_embed', 'cls_token', 'dist_token')):
+            if parameter.ndim <= 1 or name.endswith(
+                ('pos_embed', 'cls_token', 'dist_token', *HEAD_TENSORS)
+            ):
                 no_decay.append(parameter)
             else:
                 decay.append(parameter)
