@@ -16,6 +16,8 @@
 #   scripts/train_default.sh compress   # session 10: 4 of the 12 blocks, 3 passes
 #   scripts/train_default.sh finetune   # session 12: session 10's weights trained further as run
 #   scripts/train_default.sh spectrum_head  # the shipped weights: session 12's + a spectrum head
+#   scripts/train_default.sh same_world # session 22: the shipped weights trained further on
+#                                       # batches of two worlds (not shipped: no gain)
 #
 # Sized for a 2-core CPU. Measured 2026-12-15 (the ablation run, same recipe, beside an
 # evaluation): simulating the train, validation and evaluation worlds 7 min (two processes),
@@ -414,6 +416,36 @@ ablation() {
     --out results/eval_ablation --json > results/eval_ablation.json
 }
 
+# Session 22's lever (not shipped): the shipped file as the node runs it (six passes, head and
+# whitening as fitted) trained further with multi-similarity on batches of 16 places of
+# SAME_WORLD_BATCH worlds (training.batch_worlds) and negatives from 8 m, on the 32 worlds of
+# seeds 101-108; SAME_WORLD_HEAD=true trains the head with the network (training.train_head).
+# Every variant lost validation within 50 steps (model card, session 22).
+SAME_WORLD_OUT=${SAME_WORLD_OUT:-$RUNS/same_world}
+SAME_WORLD_STEPS=${SAME_WORLD_STEPS:-600}
+SAME_WORLD_LR=${SAME_WORLD_LR:-2e-5}
+SAME_WORLD_BATCH=${SAME_WORLD_BATCH:-2}
+SAME_WORLD_HEAD=${SAME_WORLD_HEAD:-false}
+
+same_world() {
+  mkdir -p "$SAME_WORLD_OUT"
+  seed_worlds "$CAMPAIGN_SEEDS" simulate
+  validation_worlds
+  $FL train --config config/forestlpr.yaml --set model.depth=4 --set 'model.levels=[2,3,4]' \
+    --set model.stem=polar --set model.pooling=rings --set model.whitening=true \
+    --set model.yaw_phases=2 --set model.ring_spectrum=0.7 --set model.ring_spectrum_dim=256 \
+    --set model.ring_spectrum_reduce=true --set 'model.heading_shifts=[2.0]' "${WORLDS[@]}" \
+    --val-dataset "$DATA/val211" --out "$SAME_WORLD_OUT" --cache-dir "$CACHE" \
+    --init-from forestlpr_ros/weights/forestlpr_cpu.pt --stage1-steps "$SAME_WORLD_STEPS" \
+    --stage2-steps 0 --loss multi_similarity --batch-size 16 --views-per-place 2 \
+    --lr-stage1 "$SAME_WORLD_LR" --positive-iou 0.5 --negative-distance 8 \
+    --train-set positive_search_radius=5.0 --train-set batch_worlds="$SAME_WORLD_BATCH" \
+    --train-set train_head="$SAME_WORLD_HEAD" --mining-refresh-steps 100 \
+    --train-set mining_max_samples=1600 --checkpoint-every 25 --steps-per-epoch 50 \
+    --val-time-window-s "$TIME_WINDOW_S" --threads 2 --shift-m 1.5 \
+    --occlusion-probability 0.3 --density-dropout 0.05 --resume
+}
+
 case "$STEP" in
   data) data ;;
   train) train ;;
@@ -428,6 +460,7 @@ case "$STEP" in
   compress) compress ;;
   finetune) finetune ;;
   spectrum_head) spectrum_head ;;
+  same_world) same_world ;;
   all) data; train; evaluate; ablation ;;
   *) echo "usage: $0 [all|data|train|evaluate|ablation|levers|worlds|campaign|whiten|distill|compress|finetune|spectrum_head]" >&2; exit 2 ;;
 esac
