@@ -462,5 +462,5 @@ case "$STEP" in
   spectrum_head) spectrum_head ;;
   same_world) same_world ;;
   all) data; train; evaluate; ablation ;;
-  *) echo "usage: $0 [all|data|train|evaluate|ablation|levers|worlds|campaign|whiten|distill|compress|finetune|spectrum_head]" >&2; exit 2 ;;
+  *) echo "usage: $0 [all|data|train|evaluate|ablation|levers|worlds|campaign|whiten|distill|compress|finetune|spectrum_head|same_world]" >&2; exit 2 ;;
 esac

@@ -150,12 +150,12 @@ class TrainingConfig:
             'neighbour_distance needs a pair loss (multi_similarity or infonce)',
         )
         _check(self.neighbour_weight >= 0, 'neighbour_weight must be >= 0')
+        _check(self.neighbour_margin >= 0, 'neighbour_margin must be >= 0')
         _check(self.batch_worlds >= 0, f'batch_worlds must be >= 0, got {self.batch_worlds!r}')
         _check(
             not self.batch_worlds or self.loss != 'triplet',
             'batch_worlds needs a pair loss (multi_similarity or infonce)',
         )
-        _check(self.neighbour_margin >= 0, 'neighbour_margin must be >= 0')
         _check(self.shift_m >= 0, f'shift_m must be >= 0, got {self.shift_m!r}')
         for name in ('occlusion_probability', 'density_dropout', 'slice_jitter'):
             value = getattr(self, name)
