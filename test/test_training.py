@@ -372,6 +372,36 @@ def test_cli_help_lists_train() -> None:
     assert '--resume' in text and '--init-from' in text and 'examples:' in text
 
 
+def test_train_warns_when_the_preset_replaces_the_config_files_model(tmp_path, caplog) -> None:
+    """The model preset replaces a --config file's model section; what it replaced (and
+    --set did not restate) is named in a warning, so a fine-tune from a file's settings does
+    not silently train another network."""
+    from forestlpr_ros.cli.main import build_parser
+    from forestlpr_ros.cli.train import pipeline_config_from_args
+    from forestlpr_ros.config import ForestLPRConfig, save_config
+    from forestlpr_ros.model.presets import model_preset
+
+    model = dataclasses.replace(model_preset('cpu'), gem_p=4.0, mlp_ratio=2.0)
+    save_config(ForestLPRConfig(model=model), tmp_path / 'file.yaml')
+    parser = build_parser()
+
+    def config_of(*extra: str):
+        base = ['train', '--dataset', 'D', '--out', 'O', '--config', str(tmp_path / 'file.yaml')]
+        return pipeline_config_from_args(parser.parse_args([*base, *extra]))
+
+    with caplog.at_level('WARNING', logger='forestlpr_ros.cli.train'):
+        assert config_of().model.gem_p == model_preset('cpu').gem_p
+    assert 'gem_p, mlp_ratio' in caplog.text
+    caplog.clear()
+    with caplog.at_level('WARNING', logger='forestlpr_ros.cli.train'):
+        assert config_of('--set', 'model.mlp_ratio=2.0').model.mlp_ratio == 2.0
+    assert 'replaced these model settings' in caplog.text and 'mlp_ratio' not in caplog.text
+    caplog.clear()
+    with caplog.at_level('WARNING', logger='forestlpr_ros.cli.train'):
+        config_of('--set', 'model.mlp_ratio=2.0', '--set', 'model.gem_p=4.0')
+    assert caplog.text == ''
+
+
 DDP_WORKER = """
 import sys
 sys.path.insert(0, {test_dir!r})

@@ -108,7 +108,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         '--preset',
         choices=['cpu', 'paper'],
         default='cpu',
-        help='model preset (default cpu); --set model.* still overrides it',
+        help="model preset (default cpu): it replaces a --config file's model section (a "
+        'warning names what differs); --set model.* still overrides it',
     )
     parser.add_argument(
         '--variant',
@@ -152,17 +153,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def pipeline_config_from_args(args: argparse.Namespace):
     """YAML/defaults -> model preset -> --variant -> --set overrides."""
-    from forestlpr_ros.config import load_config, parse_override, with_overrides
+    from forestlpr_ros.config import flatten, load_config, parse_override, with_overrides
     from forestlpr_ros.model.presets import model_preset
 
-    config = load_config(args.config)
-    config = dataclasses.replace(config, model=model_preset(args.preset))
+    loaded = load_config(args.config)
+    config = dataclasses.replace(loaded, model=model_preset(args.preset))
     if args.variant:
         config = dataclasses.replace(
             config, model=dataclasses.replace(config.model, variant=args.variant)
         )
     overrides = dict(parse_override(item) for item in args.set or [])
-    return with_overrides(config, overrides) if overrides else config
+    config = with_overrides(config, overrides) if overrides else config
+    final = flatten(config.model)
+    replaced = sorted(k for k, v in flatten(loaded.model).items() if final[k] != v)
+    if args.config and replaced:
+        logging.getLogger(__name__).warning(
+            'the %s preset replaced these model settings of %s: %s (restate them with --set '
+            'model.KEY=VALUE to keep them)',
+            args.preset,
+            args.config,
+            ', '.join(replaced),
+        )
+    return config
 
 
 def training_config_from_args(args: argparse.Namespace):
