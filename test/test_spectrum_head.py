@@ -242,6 +242,11 @@ def test_the_command_fits_a_head_into_a_checkpoint_that_whitening_keeps(tmp_path
     assert moved == (reduced.metadata['spectrum_head']['step'] > 0)
     with torch.no_grad():
         assert reduced.model(torch.rand(2, 5, 40, 40)).shape == (2, config.model.output_dim + 4)
+    # a whitening keeps the head's own reduction too
+    whitened_checkpoint(learnt, [roots[0], roots[1]], cache, whitened, time_window_s=5.0)
+    kept = load_checkpoint(whitened)
+    assert kept.config.model.ring_spectrum_reduce
+    assert torch.equal(kept.model.spectrum_reduce_weight, reduced.model.spectrum_reduce_weight)
     # a later run continues from that head: its step 0 is the head it starts from
     continued = tmp_path / 'continued.pt'
     capsys.readouterr()

@@ -129,6 +129,7 @@ def fit_configs(model_config, phases: int):
         heading_centre=True,
         ring_spectrum=0.0,
         ring_spectrum_dim=0,
+        ring_spectrum_reduce=False,
     )
     return describing, dataclasses.replace(model_config, whitening=True, yaw_phases=phases)
 
