@@ -338,6 +338,14 @@ class ModelConfig:
             f'model.levels must lie in [1, depth={self.depth}], got {self.levels!r}',
         )
 
+    def without_spectrum_head(self, ring_spectrum: float = 0.0) -> ModelConfig:
+        """This configuration with the fitted spectrum head off (its axes and its own token
+        reduction go together) and the raw ring spectra at weight ``ring_spectrum`` (0: none):
+        what the head's and the whitening's fits describe with."""
+        return dataclasses.replace(
+            self, ring_spectrum=ring_spectrum, ring_spectrum_dim=0, ring_spectrum_reduce=False
+        )
+
 
 @dataclass
 class DatabaseConfig:

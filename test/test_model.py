@@ -653,7 +653,8 @@ def test_the_head_made_parameters_trains_with_the_network_and_saves_as_before(tm
     so the descriptor, the state dict and a saved checkpoint are unchanged, and a loss's
     gradient now reaches the head."""
     from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
-    from forestlpr_ros.training.trainer import HEAD_TENSORS, head_as_parameters
+    from forestlpr_ros.model.network import HEAD_TENSORS
+    from forestlpr_ros.training.trainer import head_as_parameters
 
     common = dict(
         stem='polar', pooling='rings', ring_spectrum=0.7, ring_spectrum_harmonics=2,

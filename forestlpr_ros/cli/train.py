@@ -166,7 +166,7 @@ def pipeline_config_from_args(args: argparse.Namespace):
     config = with_overrides(config, overrides) if overrides else config
     final = flatten(config.model)
     replaced = sorted(k for k, v in flatten(loaded.model).items() if final[k] != v)
-    if args.config and replaced:
+    if args.config and replaced:  # the built-in model section is the preset's to replace
         logging.getLogger(__name__).warning(
             'the %s preset replaced these model settings of %s: %s (restate them with --set '
             'model.KEY=VALUE to keep them)',

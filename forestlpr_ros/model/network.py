@@ -86,6 +86,14 @@ from forestlpr_ros.model.timm_compat import import_timm
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 BACKBONE_CHANNELS = 3
+# the spectrum head's tensors: buffers fitted on the frozen network
+# (training.spectrum_head), or trained with it (training.train_head)
+HEAD_TENSORS = (
+    'spectrum_projection',
+    'spectrum_bias',
+    'spectrum_reduce_weight',
+    'spectrum_reduce_bias',
+)
 
 
 class MultiBevInteraction(nn.Module):

@@ -112,9 +112,7 @@ class Features:
 def describing_config(model_config: Any) -> Any:
     """The model configuration that describes a submap as [pooled, raw spectra] (weight 1/2,
     so that both parts come back unscaled by sqrt(2))."""
-    return dataclasses.replace(
-        model_config, ring_spectrum=0.5, ring_spectrum_dim=0, ring_spectrum_reduce=False
-    )
+    return model_config.without_spectrum_head(ring_spectrum=0.5)
 
 
 def extract_features(

@@ -112,20 +112,12 @@ class Distributed:
         return cls(dist.get_rank(), dist.get_world_size(), device)
 
 
-# the spectrum head's tensors, fitted on a frozen network (training.spectrum_head) and kept
-# as buffers; ``training.train_head`` trains them with the network
-HEAD_TENSORS = (
-    'spectrum_projection',
-    'spectrum_bias',
-    'spectrum_reduce_weight',
-    'spectrum_reduce_bias',
-)
-
-
 def head_as_parameters(model: torch.nn.Module) -> list[str]:
     """The spectrum head's buffers of ``model`` made parameters under the same names (the
     state dict, and so every checkpoint, stays as it was): a network trained under a fixed
     head moves away from what the head was fitted to. Returns the names made parameters."""
+    from forestlpr_ros.model.network import HEAD_TENSORS
+
     made = []
     for name in HEAD_TENSORS:
         if name in model._buffers:
@@ -258,6 +250,8 @@ class Trainer:
         return base * warmup * (0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * i / n)))
 
     def _optimizer(self, model: torch.nn.Module) -> torch.optim.Optimizer:
+        from forestlpr_ros.model.network import HEAD_TENSORS
+
         decay, no_decay = [], []
         for name, parameter in model.named_parameters():
             if parameter.ndim <= 1 or name.endswith(

@@ -122,14 +122,11 @@ def fit_configs(model_config, phases: int):
     single passes) and the result's (whitened, the same phases, the source's heading
     shifts, averaged after the whitening of each pass)."""
     describing = dataclasses.replace(
-        model_config,
+        model_config.without_spectrum_head(),
         whitening=False,
         yaw_phases=phases,
         heading_shifts=(),
         heading_centre=True,
-        ring_spectrum=0.0,
-        ring_spectrum_dim=0,
-        ring_spectrum_reduce=False,
     )
     return describing, dataclasses.replace(model_config, whitening=True, yaw_phases=phases)
 
