@@ -219,6 +219,12 @@ class ModelConfig:
     the reduced channels, fitted with it (a copy of the ring pooling's until then): the
     pooling's reduction was trained for the mean and the first harmonics of a ring, not for
     how a place differs from its neighbours a few metres away.
+    ``side_view`` v > 0: beside the descriptor of the whole BEV (weight ``1 - v``) the same
+    descriptor of the BEV with its front and rear sectors of ``side_view_blank_deg`` each
+    blanked (weight ``v``); D and the passes double. A sensor with a blind sector behind it
+    (a legged robot's body, the operator of a handheld payload) sees, on a revisit from the
+    opposite heading, the side of a place it did not see the first time: what both views
+    hold are the side sectors, which the second part describes alone.
     """
 
     WHERE: ClassVar[str] = 'model'
@@ -276,6 +282,15 @@ class ModelConfig:
         '',
         "with ring_spectrum_dim: the spectra read the tokens through the head's own learned "
         "reduction instead of the ring pooling's",
+    )
+    side_view: float = setting(
+        0.0,
+        '[0, 1)',
+        'weight of the descriptor of the side sectors alone (front and rear blanked) beside '
+        'that of the whole BEV (0: off)',
+    )
+    side_view_blank_deg: float = setting(
+        120.0, '(0, 180)', 'with side_view: the width of the front and of the rear sector blanked'
     )
 
     def __post_init__(self) -> None:
@@ -340,10 +355,15 @@ class ModelConfig:
 
     def without_spectrum_head(self, ring_spectrum: float = 0.0) -> ModelConfig:
         """This configuration with the fitted spectrum head off (its axes and its own token
-        reduction go together) and the raw ring spectra at weight ``ring_spectrum`` (0: none):
-        what the head's and the whitening's fits describe with."""
+        reduction go together), the raw ring spectra at weight ``ring_spectrum`` (0: none) and
+        no side view (its part repeats the whole one's): what the head's and the whitening's
+        fits describe with."""
         return dataclasses.replace(
-            self, ring_spectrum=ring_spectrum, ring_spectrum_dim=0, ring_spectrum_reduce=False
+            self,
+            ring_spectrum=ring_spectrum,
+            ring_spectrum_dim=0,
+            ring_spectrum_reduce=False,
+            side_view=0.0,
         )
 
 

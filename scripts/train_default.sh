@@ -343,11 +343,16 @@ finetune() {
 # two phases (6 GB of tokens) 37 min, the shipped weights to the bit (session 18);
 # session 16's recipe 1 min 3 s there, 4 min 6 s on the 2-core AMD EPYC. The result is the
 # same to the last bit only on the same CPU kind (the fp32 kernels differ between them).
+# Since session 23 the shipped file is that result with the side view on (SPECTRUM_SIDE_VIEW,
+# model.side_view 0.5: the descriptor of the BEV with its front and rear 120 degrees
+# blanked beside the whole one; the same weights, a test-time setting):
+# $SPECTRUM_OUT/shipped_side.pt (SPECTRUM_SIDE_VIEW=0: none).
 SPECTRUM_FROM=${SPECTRUM_FROM:-}
 SPECTRUM_FROM_COMMIT=${SPECTRUM_FROM_COMMIT:-5577e03}
 SPECTRUM_SEEDS=${SPECTRUM_SEEDS:-"101 102 103 104"}
 SPECTRUM_OUT=${SPECTRUM_OUT:-$RUNS/spectrum_head}
 SPECTRUM_PHASES=${SPECTRUM_PHASES:-2}
+SPECTRUM_SIDE_VIEW=${SPECTRUM_SIDE_VIEW:-0.5}
 
 spectrum_head() {
   mkdir -p "$SPECTRUM_OUT"
@@ -364,6 +369,10 @@ spectrum_head() {
     --val-dataset "$DATA/val211" --cache-dir "$CACHE" --out "$SPECTRUM_OUT/shipped.pt" \
     --dim 256 --weight 0.7 --steps 3000 --lr 1e-4 --threshold-weight 1 --learn-reduce \
     --time-window-s "$TIME_WINDOW_S" --threads "${CAMPAIGN_THREADS:-2}" --json > "$SPECTRUM_OUT/fit.json"
+  if [ "$SPECTRUM_SIDE_VIEW" != 0 ]; then
+    $PY -m forestlpr_ros.training.settings --checkpoint "$SPECTRUM_OUT/shipped.pt" \
+      --set "side_view=$SPECTRUM_SIDE_VIEW" --out "$SPECTRUM_OUT/shipped_side.pt"
+  fi
 }
 
 train() {

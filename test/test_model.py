@@ -549,6 +549,69 @@ def test_the_heads_own_token_reduction_reads_the_tokens_the_fit_keeps():
         tiny('single', stem='polar', pooling='rings', ring_spectrum=0.7, ring_spectrum_reduce=True)
 
 
+def test_side_view_mask_blanks_the_front_and_the_rear_sector():
+    """The grid's rows run from the front edge to the rear one: the mask is 0 straight ahead
+    and behind, 1 to the left and right, and blanks 2 x the width of the circle."""
+    from forestlpr_ros.model.network import side_view_mask
+
+    mask = side_view_mask(60, 120.0, torch.device('cpu'))
+    assert mask[0, 30] == 0 and mask[59, 29] == 0  # front and rear edges, middle column
+    assert mask[30, 0] == 1 and mask[29, 59] == 1  # left and right edges, middle row
+    centre = torch.arange(60, dtype=torch.float64) - 29.5
+    inside = torch.hypot(*torch.meshgrid(centre, centre, indexing='ij')) < 30
+    blanked = float(1.0 - mask[inside].mean())
+    assert abs(blanked - 240.0 / 360.0) < 0.02
+    narrow = side_view_mask(60, 60.0, torch.device('cpu'))
+    assert abs(float(1.0 - narrow[inside].mean()) - 120.0 / 360.0) < 0.02
+
+
+def test_side_view_sits_beside_the_whole_descriptor_and_reads_the_sides_only():
+    """``model.side_view`` v: the descriptor of the whole BEV times sqrt(1 - v) beside that of
+    the BEV with its front and rear sectors blanked times sqrt(v), from the same weights;
+    content straight ahead or behind moves only the first part; D doubles; the fits'
+    describing configuration has it off; off, earlier databases keep their identity."""
+    from forestlpr_ros.model.checkpoint import descriptor_identity
+    from forestlpr_ros.model.network import side_view_mask
+    from forestlpr_ros.training.trainer import transfer_weights
+
+    common = dict(
+        stem='polar',
+        pooling='rings',
+        heading_shifts=(2.0,),
+        ring_spectrum=0.5,
+        ring_spectrum_harmonics=2,
+    )
+    plain = build_model(tiny('single', **common), 5, seed=0).eval()
+    sided = build_model(tiny('single', side_view=0.3, side_view_blank_deg=90.0, **common), 5)
+    sided.eval()
+    slices = F.avg_pool2d(bev_batch(3, 5, 32), 3, 1, 1) * 5.0
+    mask = side_view_mask(32, 90.0, torch.device('cpu'))
+    with torch.no_grad():
+        plain.ring_projection.weight.normal_(0.0, 1.0)
+        transfer_weights(plain, sided)
+        out = sided(slices)
+        assert sided.output_dim == 2 * plain.output_dim == out.shape[1]
+        torch.testing.assert_close(out.norm(dim=-1), torch.ones(3), rtol=0, atol=1e-5)
+        whole, side = out[:, : plain.output_dim], out[:, plain.output_dim :]
+        torch.testing.assert_close(whole, plain(slices) * math.sqrt(0.7), rtol=0, atol=1e-6)
+        torch.testing.assert_close(side, plain(slices * mask) * math.sqrt(0.3), rtol=0, atol=1e-6)
+        assert float((plain(slices) * plain(slices * mask)).sum(-1).max()) < 0.999
+        ahead = slices.clone()
+        ahead[:, :, :4, 14:18] = 1.0  # a stem straight ahead, inside the blanked front sector
+        moved = sided(ahead)
+        assert float((moved[:, : plain.output_dim] - whole).abs().max()) > 1e-3
+        torch.testing.assert_close(moved[:, plain.output_dim :], side, rtol=0, atol=1e-6)
+        with pytest.raises(BadConfig, match='side_view'):
+            sided.forward_with_tokens(slices)
+    assert sided.config.without_spectrum_head().side_view == 0.0
+    assert descriptor_identity(ForestLPRConfig()) == descriptor_identity(
+        ForestLPRConfig(model=ModelConfig(side_view=0.0))
+    )
+    for bad in (dict(side_view=1.0), dict(side_view=-0.1), dict(side_view_blank_deg=180.0)):
+        with pytest.raises(BadConfig, match='side_view'):
+            tiny('single', **bad)
+
+
 def test_polar_image_rows_are_rings_and_a_turn_shifts_its_columns():
     from forestlpr_ros.model.network import PolarStem
 

@@ -51,6 +51,8 @@ LATER_MODEL_SETTINGS: dict[str, Any] = {
     'ring_spectrum_harmonics': 6,
     'ring_spectrum_dim': 0,
     'ring_spectrum_reduce': False,
+    'side_view': 0.0,
+    'side_view_blank_deg': 120.0,
 }
 
 

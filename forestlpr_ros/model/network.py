@@ -281,6 +281,18 @@ def harmonic_weights(
         return cos.float().to(device), sin.float().to(device)
 
 
+@functools.lru_cache(maxsize=8)
+def side_view_mask(size: int, blank_deg: float, device: torch.device) -> torch.Tensor:
+    """``(size, size)`` 1 / 0 mask of a BEV grid that blanks the cells whose bearing lies
+    within half ``blank_deg`` of straight ahead or straight behind (the grid's rows run from
+    the front edge to the rear one, see forestlpr_ros.bev.density); made once per device."""
+    with torch.inference_mode(False):
+        centre = torch.arange(size, dtype=torch.float64) - (size - 1) / 2.0
+        rows, cols = torch.meshgrid(centre, centre, indexing='ij')
+        off_axis = torch.atan2(cols.abs(), rows.abs())
+        return (off_axis >= math.radians(blank_deg) / 2.0).float().to(device)
+
+
 def canonical_angles(slices: torch.Tensor, order: int) -> torch.Tensor:
     """``(B, S, G, G)`` -> ``(B,)`` the turn (rad, within +-pi / order) that brings the phase
     of the slices' summed density's ``order``-th angular harmonic to zero under
@@ -503,7 +515,8 @@ class ForestLPR(nn.Module):
 
     @property
     def output_dim(self) -> int:
-        return self.config.output_dim + self.spectrum_dim
+        whole = self.config.output_dim + self.spectrum_dim
+        return 2 * whole if self.config.side_view else whole
 
     @property
     def spectrum_dim(self) -> int:
@@ -608,12 +621,22 @@ class ForestLPR(nn.Module):
         return descriptor
 
     def forward(self, slices: torch.Tensor) -> torch.Tensor:
-        descriptor, fused, batch = self._pooled_and_fused(slices)
-        return self._with_spectrum(descriptor, fused, batch)
+        weight = self.config.side_view
+        if not weight:
+            descriptor, fused, batch = self._pooled_and_fused(slices)
+            return self._with_spectrum(descriptor, fused, batch)
+        mask = side_view_mask(slices.shape[-1], self.config.side_view_blank_deg, slices.device)
+        both = torch.cat([slices, slices * mask.to(slices.dtype)])
+        descriptor, fused, batch = self._pooled_and_fused(both)
+        whole, side = self._with_spectrum(descriptor, fused, batch).chunk(2)
+        return torch.cat([whole * math.sqrt(1.0 - weight), side * math.sqrt(weight)], dim=-1)
 
     def forward_with_tokens(self, slices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The descriptor and the tokens its ring spectra read, ``(B, Q, R * S, F)`` for the
-        Q copies of each submap (the spectrum head's fit learns a reduction of them)."""
+        Q copies of each submap (the spectrum head's fit learns a reduction of them); without
+        ``model.side_view`` (see ModelConfig.without_spectrum_head)."""
+        if self.config.side_view:
+            raise BadConfig('forward_with_tokens describes without model.side_view')
         descriptor, fused, batch = self._pooled_and_fused(slices)
         tokens = fused[:, 2:]
         tokens = tokens.reshape(-1, batch, *tokens.shape[1:]).transpose(0, 1)

@@ -1,11 +1,11 @@
 """Same weights, other test-time model settings: a checkpoint's ``model.heading_shifts``,
-``model.yaw_phases``, ``model.canonical_yaw`` or ``model.ring_spectrum`` changed without
-retraining.
+``model.yaw_phases``, ``model.canonical_yaw``, ``model.ring_spectrum`` or ``model.side_view``
+changed without retraining.
 
 These settings only decide which copies of a BEV the network reads and how their descriptors
 are combined, so trained weights serve any of them; what changes is the descriptor (and its
 cost: ``heading_shifts`` of n values and P yaw phases cost (1 + 2 n) P passes, 2 n P without
-``heading_centre``). The result
+``heading_centre``, twice that with ``side_view``). The result
 keeps the source's metadata and records the change and the source's weights digest under
 ``model_settings``.
 
@@ -30,6 +30,8 @@ TEST_TIME_SETTINGS = (
     'heading_shifts',
     'ring_spectrum',
     'ring_spectrum_harmonics',
+    'side_view',
+    'side_view_blank_deg',
     'yaw_phases',
 )
 
