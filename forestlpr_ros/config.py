@@ -224,7 +224,10 @@ class ModelConfig:
     blanked (weight ``v``); D and the passes double. A sensor with a blind sector behind it
     (a legged robot's body, the operator of a handheld payload) sees, on a revisit from the
     opposite heading, the side of a place it did not see the first time: what both views
-    hold are the side sectors, which the second part describes alone.
+    hold are the side sectors, which the second part describes alone. ``side_view_dim`` k
+    > 0: the two parts projected on k axes (fitted on training descriptors,
+    forestlpr_ros.training.side_view), so that D, the database and its searches stay as
+    without the side view.
     """
 
     WHERE: ClassVar[str] = 'model'
@@ -292,6 +295,9 @@ class ModelConfig:
     side_view_blank_deg: float = setting(
         120.0, '(0, 180)', 'with side_view: the width of the front and of the rear sector blanked'
     )
+    side_view_dim: int = setting(
+        0, '[0, 16384]', 'with side_view: axes the two parts are projected on (0: none, D doubles)'
+    )
 
     def __post_init__(self) -> None:
         self.levels = tuple(self.levels)
@@ -338,6 +344,10 @@ class ModelConfig:
             'the head)',
         )
         require(
+            self.side_view_dim == 0 or self.side_view > 0,
+            'model.side_view_dim needs model.side_view > 0 (it projects the two parts)',
+        )
+        require(
             self.ring_spectrum == 0 or self.ring_spectrum_harmonics <= sectors // 2,
             f'model.ring_spectrum_harmonics must be at most half the {sectors} sectors, got '
             f'{self.ring_spectrum_harmonics!r}',
@@ -364,6 +374,7 @@ class ModelConfig:
             ring_spectrum_dim=0,
             ring_spectrum_reduce=False,
             side_view=0.0,
+            side_view_dim=0,
         )
 
 

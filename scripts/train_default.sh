@@ -345,8 +345,10 @@ finetune() {
 # same to the last bit only on the same CPU kind (the fp32 kernels differ between them).
 # Since session 23 the shipped file is that result with the side view on (SPECTRUM_SIDE_VIEW,
 # model.side_view 0.5: the descriptor of the BEV with its front and rear 120 degrees
-# blanked beside the whole one; the same weights, a test-time setting):
-# $SPECTRUM_OUT/shipped_side.pt (SPECTRUM_SIDE_VIEW=0: none).
+# blanked beside the whole one, the two projected back on 768 axes fitted on the descriptors
+# of the same 16 worlds, forestlpr_ros.training.side_view; the network's weights as they
+# were; 6 min on the 2-core AMX Xeon): $SPECTRUM_OUT/shipped_side.pt (SPECTRUM_SIDE_VIEW=0:
+# none).
 SPECTRUM_FROM=${SPECTRUM_FROM:-}
 SPECTRUM_FROM_COMMIT=${SPECTRUM_FROM_COMMIT:-5577e03}
 SPECTRUM_SEEDS=${SPECTRUM_SEEDS:-"101 102 103 104"}
@@ -370,8 +372,10 @@ spectrum_head() {
     --dim 256 --weight 0.7 --steps 3000 --lr 1e-4 --threshold-weight 1 --learn-reduce \
     --time-window-s "$TIME_WINDOW_S" --threads "${CAMPAIGN_THREADS:-2}" --json > "$SPECTRUM_OUT/fit.json"
   if [ "$SPECTRUM_SIDE_VIEW" != 0 ]; then
-    $PY -m forestlpr_ros.training.settings --checkpoint "$SPECTRUM_OUT/shipped.pt" \
-      --set "side_view=$SPECTRUM_SIDE_VIEW" --out "$SPECTRUM_OUT/shipped_side.pt"
+    $NICE $PY -m forestlpr_ros.training.side_view --checkpoint "$SPECTRUM_OUT/shipped.pt" \
+      "${WORLDS[@]}" --cache-dir "$CACHE" --weight "$SPECTRUM_SIDE_VIEW" --blank-deg 120 \
+      --threads "${CAMPAIGN_THREADS:-2}" --out "$SPECTRUM_OUT/shipped_side.pt" --json \
+      > "$SPECTRUM_OUT/side_view.json"
   fi
 }
 

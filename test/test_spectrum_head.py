@@ -158,30 +158,17 @@ def test_bad_settings_and_data_get_clear_errors():
         fit_head(synthetic_worlds(0), HeadSettings(dim=100, steps=1), lambda *_: {'score': 0.0})
 
 
-@pytest.mark.slow
-def test_the_command_fits_a_head_into_a_checkpoint_that_whitening_keeps(tmp_path, capsys):
-    """``python -m forestlpr_ros.training.spectrum_head`` on two small simulated worlds: the
-    result has ``model.ring_spectrum_dim`` axes in its buffers (the fit's best, not the
-    initial ones; a turned copy of every training BEV beside it), describes with D =
-    output_dim + dim, records the fit in its metadata and keeps the head through a
-    whitening; a GeM checkpoint gets a clear error."""
-    import dataclasses
-    import json
-
+def cloud_worlds(tmp_path, seeds=(2, 3)) -> list[str]:
+    """Small simulated worlds on disk (one sequence of 12 submaps, two laps, each), as the
+    commands that read datasets take them."""
     from synthetic_forest import loop_trajectory, make_forest
     from synthetic_forest import synthetic_sequence as synthetic_clouds
-    from test_training import TINY_MODEL
 
-    from forestlpr_ros.config import ForestLPRConfig, with_overrides
     from forestlpr_ros.io.pcd import write_pcd
     from forestlpr_ros.io.poses import write_poses_csv
-    from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
-    from forestlpr_ros.model.network import build_model
-    from forestlpr_ros.training.spectrum_head import main
-    from forestlpr_ros.training.whitening import whitened_checkpoint
 
     roots = []
-    for seed in (2, 3):
+    for seed in seeds:
         root = tmp_path / f'world{seed}'
         stamps_ns, poses = loop_trajectory(12, laps=2, seed=seed)
         clouds = synthetic_clouds(make_forest(seed=seed), stamps_ns, poses, seed=seed,
@@ -192,6 +179,28 @@ def test_the_command_fits_a_head_into_a_checkpoint_that_whitening_keeps(tmp_path
             write_pcd(folder / 'Clouds' / f'{stamp}.pcd', cloud)
         write_poses_csv(folder / 'poses.csv', stamps_ns, poses)
         roots.append(str(root))
+    return roots
+
+
+@pytest.mark.slow
+def test_the_command_fits_a_head_into_a_checkpoint_that_whitening_keeps(tmp_path, capsys):
+    """``python -m forestlpr_ros.training.spectrum_head`` on two small simulated worlds: the
+    result has ``model.ring_spectrum_dim`` axes in its buffers (the fit's best, not the
+    initial ones; a turned copy of every training BEV beside it), describes with D =
+    output_dim + dim, records the fit in its metadata and keeps the head through a
+    whitening; a GeM checkpoint gets a clear error."""
+    import dataclasses
+    import json
+
+    from test_training import TINY_MODEL
+
+    from forestlpr_ros.config import ForestLPRConfig, with_overrides
+    from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
+    from forestlpr_ros.model.network import build_model
+    from forestlpr_ros.training.spectrum_head import main
+    from forestlpr_ros.training.whitening import whitened_checkpoint
+
+    roots = cloud_worlds(tmp_path)
     model_config = dataclasses.replace(
         TINY_MODEL, stem='polar', pooling='rings', ring_spectrum_harmonics=2
     )

@@ -53,6 +53,7 @@ LATER_MODEL_SETTINGS: dict[str, Any] = {
     'ring_spectrum_reduce': False,
     'side_view': 0.0,
     'side_view_blank_deg': 120.0,
+    'side_view_dim': 0,
 }
 
 

@@ -512,11 +512,27 @@ class ForestLPR(nn.Module):
             # fitted after training (forestlpr_ros.training.whitening); identity until then
             self.register_buffer('whitening_mean', torch.zeros(config.output_dim))
             self.register_buffer('whitening_matrix', torch.eye(config.output_dim))
+        if config.side_view and config.side_view_dim:
+            both = 2 * self.whole_dim
+            if config.side_view_dim > both:
+                raise BadConfig(
+                    f'model.side_view_dim {config.side_view_dim!r} exceeds the {both!r} values '
+                    'of the two parts'
+                )
+            # fitted after training (forestlpr_ros.training.side_view); until then the first
+            # side_view_dim values
+            self.register_buffer('side_view_projection', torch.eye(config.side_view_dim, both))
+
+    @property
+    def whole_dim(self) -> int:
+        """The length of the descriptor of one view (the pooled part and the spectra)."""
+        return self.config.output_dim + self.spectrum_dim
 
     @property
     def output_dim(self) -> int:
-        whole = self.config.output_dim + self.spectrum_dim
-        return 2 * whole if self.config.side_view else whole
+        if not self.config.side_view:
+            return self.whole_dim
+        return self.config.side_view_dim or 2 * self.whole_dim
 
     @property
     def spectrum_dim(self) -> int:
@@ -629,7 +645,10 @@ class ForestLPR(nn.Module):
         both = torch.cat([slices, slices * mask.to(slices.dtype)])
         descriptor, fused, batch = self._pooled_and_fused(both)
         whole, side = self._with_spectrum(descriptor, fused, batch).chunk(2)
-        return torch.cat([whole * math.sqrt(1.0 - weight), side * math.sqrt(weight)], dim=-1)
+        both = torch.cat([whole * math.sqrt(1.0 - weight), side * math.sqrt(weight)], dim=-1)
+        if not self.config.side_view_dim:
+            return both
+        return F.normalize(both @ self.side_view_projection.to(both.dtype).T, dim=-1)
 
     def forward_with_tokens(self, slices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The descriptor and the tokens its ring spectra read, ``(B, Q, R * S, F)`` for the

@@ -1,0 +1,146 @@
+"""Turn on a checkpoint's side view and fit the projection that keeps its descriptor size.
+
+With ``model.side_view`` the descriptor is that of the whole BEV beside that of the BEV with
+its front and rear sectors blanked (see ModelConfig): twice the values, and a flat search
+over them twice as slow. The two parts are far from independent (one network reads nearly
+the same image twice), so a few axes hold almost all of them: this describes the training
+worlds with the side view on and keeps the ``--dim`` leading axes of their descriptors
+(``model.side_view_dim``; the right singular vectors of the rows as they are, not centred:
+the search compares inner products, and a mean taken off would change them). Only the
+projection is fitted; the network's weights stay as they are.
+
+    python -m forestlpr_ros.training.side_view \\
+        --checkpoint forestlpr_ros/weights/forestlpr_cpu.pt \\
+        --dataset results/sim_data/train/venman_s101 ... \\
+        --cache-dir results/sim_data/.bev_cache --out results/train/side_view.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from forestlpr_ros.errors import BadDataset, ForestLPRError
+
+
+def fit_projection(descriptors: np.ndarray, dim: int) -> tuple[np.ndarray, float]:
+    """``(dim, D)`` orthonormal rows spanning most of the unit ``descriptors`` (N, D), and the
+    share of their squared norm those rows keep."""
+    if dim > descriptors.shape[1]:
+        raise BadDataset(f'dim {dim!r} exceeds the {descriptors.shape[1]!r} descriptor values')
+    if descriptors.shape[0] < dim:
+        raise BadDataset(f'{descriptors.shape[0]!r} descriptors cannot fit {dim!r} axes')
+    rows = np.asarray(descriptors, np.float64)
+    _, values, axes = np.linalg.svd(rows, full_matrices=False)
+    kept = float((values[:dim] ** 2).sum() / (values**2).sum())
+    return axes[:dim].astype(np.float32), kept
+
+
+def side_view_checkpoint(
+    checkpoint: str | Path,
+    datasets: list[str],
+    cache_dir: str,
+    out: str | Path,
+    *,
+    weight: float = 0.5,
+    blank_deg: float = 120.0,
+    dim: int = 0,
+    progress: bool = False,
+    log: Callable[[str], None] = lambda _: None,
+) -> dict[str, Any]:
+    """``checkpoint`` with ``model.side_view`` ``weight`` (front and rear ``blank_deg``
+    blanked) and its projection on ``dim`` axes (0: the descriptor size without the side view)
+    fitted on ``datasets``, saved to ``out`` (atomically); returns what was fitted (also in its
+    metadata)."""
+    import torch
+
+    from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
+    from forestlpr_ros.training.data import load_cached_dataset
+    from forestlpr_ros.training.heldout import cache_config, checkpoint_channels
+    from forestlpr_ros.training.trainer import _describe_array, rebuilt
+
+    loaded = load_checkpoint(checkpoint)
+    config = loaded.config
+    sided = dataclasses.replace(
+        config.model, side_view=weight, side_view_blank_deg=blank_deg, side_view_dim=0
+    )
+    model = rebuilt(loaded.model, sided, config.bev.num_slices)
+    dim = dim or model.whole_dim
+    base = cache_config(config)
+    channels = checkpoint_channels(config, base)
+    sequences = load_cached_dataset(datasets, base, cache_dir, voxel_size=2.0, progress=progress)
+    if not sequences:
+        raise BadDataset(f'no sequences under {datasets!r}')
+    log(f'describing {sum(len(s) for s in sequences)} submaps of {len(sequences)} sequences')
+    described = np.concatenate([_describe_array(model, s.slices, channels) for s in sequences])
+    projection, kept = fit_projection(described, dim)
+    log(f'{dim} axes keep {100.0 * kept:.3f} % of the descriptors')
+    result_config = dataclasses.replace(sided, side_view_dim=dim)
+    result = rebuilt(loaded.model, result_config, config.bev.num_slices)
+    with torch.no_grad():
+        result.side_view_projection.copy_(torch.from_numpy(projection))
+    fitted = {
+        'source': str(checkpoint),
+        'source_digest': loaded.weights_digest,
+        'submaps': int(described.shape[0]),
+        'worlds': len({s.env for s in sequences}),
+        'weight': weight,
+        'blank_deg': blank_deg,
+        'dim': dim,
+        'kept': kept,
+    }
+    metadata = dict(loaded.metadata)
+    metadata['side_view'] = fitted
+    save_checkpoint(out, result, dataclasses.replace(config, model=result_config), metadata)
+    return fitted
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    parser.add_argument('--checkpoint', required=True, metavar='FILE')
+    parser.add_argument('--dataset', action='append', required=True, metavar='DIR')
+    parser.add_argument('--cache-dir', required=True, metavar='DIR')
+    parser.add_argument('--out', required=True, metavar='FILE')
+    parser.add_argument('--weight', type=float, default=0.5, help='model.side_view')
+    parser.add_argument('--blank-deg', type=float, default=120.0, help='model.side_view_blank_deg')
+    parser.add_argument(
+        '--dim', type=int, default=0, help='model.side_view_dim (0: D without the side view)'
+    )
+    parser.add_argument('--threads', type=int, default=0)
+    parser.add_argument('--json', action='store_true', help='print what was fitted')
+    args = parser.parse_args(argv)
+    if args.threads > 0:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    try:
+        fitted = side_view_checkpoint(
+            args.checkpoint,
+            args.dataset,
+            args.cache_dir,
+            args.out,
+            weight=args.weight,
+            blank_deg=args.blank_deg,
+            dim=args.dim,
+            progress=sys.stderr.isatty(),
+            log=lambda line: print(line, file=sys.stderr, flush=True),
+        )
+    except ForestLPRError as err:
+        print(f'error: {err}', file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(fitted, indent=1))
+    else:
+        print(f'{args.out}: side view {fitted["weight"]}, {fitted["dim"]} axes')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
