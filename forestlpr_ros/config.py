@@ -224,7 +224,9 @@ class ModelConfig:
     blanked (weight ``v``); D and the passes double. A sensor with a blind sector behind it
     (a legged robot's body, the operator of a handheld payload) sees, on a revisit from the
     opposite heading, the side of a place it did not see the first time: what both views
-    hold are the side sectors, which the second part describes alone. ``side_view_dim`` k
+    hold are the side sectors, which the second part describes alone (with
+    ``side_view_copies`` false in one pass, without the heading copies and yaw phases, at a
+    fraction of the cost). ``side_view_dim`` k
     > 0: the two parts projected on k axes (fitted on training descriptors,
     forestlpr_ros.training.side_view), so that D, the database and its searches stay as
     without the side view.
@@ -294,6 +296,12 @@ class ModelConfig:
     )
     side_view_blank_deg: float = setting(
         120.0, '(0, 180)', 'with side_view: the width of the front and of the rear sector blanked'
+    )
+    side_view_copies: bool = setting(
+        True,
+        '',
+        'with side_view: the side view described with the heading copies and yaw phases too '
+        '(false: one pass of the blanked BEV)',
     )
     side_view_dim: int = setting(
         0, '[0, 16384]', 'with side_view: axes the two parts are projected on (0: none, D doubles)'

@@ -603,6 +603,19 @@ def test_side_view_sits_beside_the_whole_descriptor_and_reads_the_sides_only():
         torch.testing.assert_close(moved[:, plain.output_dim :], side, rtol=0, atol=1e-6)
         with pytest.raises(BadConfig, match='side_view'):
             sided.forward_with_tokens(slices)
+        # in one pass: the side part is the descriptor of the blanked BEV without the
+        # heading copies, the whole part as before
+        one_pass_config = dataclasses.replace(sided.config, side_view_copies=False)
+        one_pass = build_model(one_pass_config, 5).eval()
+        single_config = dataclasses.replace(plain.config, heading_shifts=())
+        single = build_model(single_config, 5).eval()
+        transfer_weights(plain, one_pass)
+        transfer_weights(plain, single)
+        quick = one_pass(slices)
+        torch.testing.assert_close(quick[:, : plain.output_dim], whole, rtol=0, atol=1e-6)
+        expected = single(slices * mask) * math.sqrt(0.3)
+        torch.testing.assert_close(quick[:, plain.output_dim :], expected, rtol=0, atol=1e-6)
+        assert float((quick[:, plain.output_dim :] - side).abs().max()) > 1e-3
     assert sided.config.without_spectrum_head().side_view == 0.0
     assert descriptor_identity(ForestLPRConfig()) == descriptor_identity(
         ForestLPRConfig(model=ModelConfig(side_view=0.0))

@@ -100,6 +100,13 @@ def test_the_command_fits_the_projection_into_a_checkpoint(tmp_path, capsys):
     assert sided.metadata['side_view']['source_digest'] == load_checkpoint(source).weights_digest
     with torch.no_grad():
         assert sided.model(torch.rand(2, 5, 40, 40)).shape == (2, 16)
+    quick = tmp_path / 'quick.pt'
+    code = main(['--checkpoint', str(source), '--dataset', roots[0], '--dataset', roots[1],
+                 '--cache-dir', str(tmp_path / 'cache'), '--out', str(quick), '--one-pass',
+                 '--weight', '0.3', '--json'])  # fmt: skip
+    assert code == 0 and json.loads(capsys.readouterr().out)['copies'] is False
+    quick_model = load_checkpoint(quick).config.model
+    assert (quick_model.side_view, quick_model.side_view_copies) == (0.3, False)
     assert main(['--checkpoint', str(source), '--dataset', roots[0], '--cache-dir',
                  str(tmp_path / 'cache'), '--out', str(out), '--dim', '999']) == 2  # fmt: skip
     assert 'exceeds' in capsys.readouterr().err

@@ -54,6 +54,7 @@ LATER_MODEL_SETTINGS: dict[str, Any] = {
     'side_view': 0.0,
     'side_view_blank_deg': 120.0,
     'side_view_dim': 0,
+    'side_view_copies': True,
 }
 
 

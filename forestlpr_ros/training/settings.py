@@ -32,6 +32,7 @@ TEST_TIME_SETTINGS = (
     'ring_spectrum_harmonics',
     'side_view',
     'side_view_blank_deg',
+    'side_view_copies',
     'yaw_phases',
 )
 

@@ -52,13 +52,14 @@ def side_view_checkpoint(
     weight: float = 0.5,
     blank_deg: float = 120.0,
     dim: int = 0,
+    copies: bool = True,
     progress: bool = False,
     log: Callable[[str], None] = lambda _: None,
 ) -> dict[str, Any]:
     """``checkpoint`` with ``model.side_view`` ``weight`` (front and rear ``blank_deg``
-    blanked) and its projection on ``dim`` axes (0: the descriptor size without the side view)
-    fitted on ``datasets``, saved to ``out`` (atomically); returns what was fitted (also in its
-    metadata)."""
+    blanked; ``copies`` false: in one pass) and its projection on ``dim`` axes (0: the
+    descriptor size without the side view) fitted on ``datasets``, saved to ``out``
+    (atomically); returns what was fitted (also in its metadata)."""
     import torch
 
     from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
@@ -69,7 +70,11 @@ def side_view_checkpoint(
     loaded = load_checkpoint(checkpoint)
     config = loaded.config
     sided = dataclasses.replace(
-        config.model, side_view=weight, side_view_blank_deg=blank_deg, side_view_dim=0
+        config.model,
+        side_view=weight,
+        side_view_blank_deg=blank_deg,
+        side_view_copies=copies,
+        side_view_dim=0,
     )
     model = rebuilt(loaded.model, sided, config.bev.num_slices)
     dim = dim or model.whole_dim
@@ -93,6 +98,7 @@ def side_view_checkpoint(
         'worlds': len({s.env for s in sequences}),
         'weight': weight,
         'blank_deg': blank_deg,
+        'copies': copies,
         'dim': dim,
         'kept': kept,
     }
@@ -113,6 +119,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         '--dim', type=int, default=0, help='model.side_view_dim (0: D without the side view)'
     )
+    parser.add_argument(
+        '--one-pass',
+        action='store_true',
+        help='model.side_view_copies false: the side view in one pass of the blanked BEV',
+    )
     parser.add_argument('--threads', type=int, default=0)
     parser.add_argument('--json', action='store_true', help='print what was fitted')
     args = parser.parse_args(argv)
@@ -129,6 +140,7 @@ def main(argv: list[str] | None = None) -> int:
             weight=args.weight,
             blank_deg=args.blank_deg,
             dim=args.dim,
+            copies=not args.one_pass,
             progress=sys.stderr.isatty(),
             log=lambda line: print(line, file=sys.stderr, flush=True),
         )
