@@ -66,6 +66,10 @@ model:
   ring_spectrum_harmonics: 6
   ring_spectrum_dim: 256
   ring_spectrum_reduce: true
+  side_view: 0.0
+  side_view_blank_deg: 120.0
+  side_view_copies: true
+  side_view_dim: 0
 database:
   index: flat
   hnsw_m: 32

@@ -226,10 +226,9 @@ class ModelConfig:
     opposite heading, the side of a place it did not see the first time: what both views
     hold are the side sectors, which the second part describes alone (with
     ``side_view_copies`` false in one pass, without the heading copies and yaw phases, at a
-    fraction of the cost). ``side_view_dim`` k
-    > 0: the two parts projected on k axes (fitted on training descriptors,
-    forestlpr_ros.training.side_view), so that D, the database and its searches stay as
-    without the side view.
+    fraction of the cost). ``side_view_dim`` k > 0: the two parts projected on k axes
+    (fitted on training descriptors, forestlpr_ros.training.side_view), so that D, the
+    database and its searches stay as without the side view.
     """
 
     WHERE: ClassVar[str] = 'model'

@@ -343,18 +343,18 @@ finetune() {
 # two phases (6 GB of tokens) 37 min, the shipped weights to the bit (session 18);
 # session 16's recipe 1 min 3 s there, 4 min 6 s on the 2-core AMD EPYC. The result is the
 # same to the last bit only on the same CPU kind (the fp32 kernels differ between them).
-# Since session 23 the shipped file is that result with the side view on (SPECTRUM_SIDE_VIEW,
-# model.side_view 0.5: the descriptor of the BEV with its front and rear 120 degrees
-# blanked beside the whole one, the two projected back on 768 axes fitted on the descriptors
-# of the same 16 worlds, forestlpr_ros.training.side_view; the network's weights as they
-# were; 6 min on the 2-core AMX Xeon): $SPECTRUM_OUT/shipped_side.pt (SPECTRUM_SIDE_VIEW=0:
-# none).
+# SPECTRUM_SIDE_VIEW=0.5 (session 23's option, not the shipped default: twice the model's
+# time) then turns on the side view (model.side_view 0.5: the descriptor of the BEV with its
+# front and rear 120 degrees blanked beside the whole one, the two projected back on 768
+# axes fitted on the descriptors of the same 16 worlds, forestlpr_ros.training.side_view;
+# the network's weights as they were; 6 min on the 2-core AMX Xeon):
+# $SPECTRUM_OUT/shipped_side.pt.
 SPECTRUM_FROM=${SPECTRUM_FROM:-}
 SPECTRUM_FROM_COMMIT=${SPECTRUM_FROM_COMMIT:-5577e03}
 SPECTRUM_SEEDS=${SPECTRUM_SEEDS:-"101 102 103 104"}
 SPECTRUM_OUT=${SPECTRUM_OUT:-$RUNS/spectrum_head}
 SPECTRUM_PHASES=${SPECTRUM_PHASES:-2}
-SPECTRUM_SIDE_VIEW=${SPECTRUM_SIDE_VIEW:-0.5}
+SPECTRUM_SIDE_VIEW=${SPECTRUM_SIDE_VIEW:-0}
 
 spectrum_head() {
   mkdir -p "$SPECTRUM_OUT"

@@ -648,7 +648,7 @@ class ForestLPR(nn.Module):
             whole, side = self._with_spectrum(descriptor, fused, batch).chunk(2)
         else:
             whole = self._with_spectrum(*self._pooled_and_fused(slices))
-            side = self._with_spectrum(*self._pooled_and_fused(blanked, copies=False))
+            side = self._with_spectrum(*self._pooled_and_fused(blanked, with_copies=False))
         both = torch.cat([whole * math.sqrt(1.0 - weight), side * math.sqrt(weight)], dim=-1)
         if not self.config.side_view_dim:
             return both
@@ -686,18 +686,18 @@ class ForestLPR(nn.Module):
         return mean_of_copies(self.ring_pooling.spectrum(copy_major, harmonics, reduction), batch)
 
     def _pooled_and_fused(
-        self, slices: torch.Tensor, copies: bool = True
+        self, slices: torch.Tensor, with_copies: bool = True
     ) -> tuple[torch.Tensor, torch.Tensor, int]:
         """The pooled descriptor ``(B, D0)``, the fused tokens of every copy and B; without
-        ``copies`` of the slices alone (no heading copies, one yaw phase)."""
+        ``with_copies`` of the slices alone (no heading copies, one yaw phase)."""
         self._check_input(slices)
         if self.config.canonical_yaw:
             angles = canonical_angles(slices, self.config.canonical_yaw).to(slices.dtype)
             slices = transform_images(slices, angles).clamp(0.0, 1.0)
         batch = slices.shape[0]
-        if copies and self.config.heading_shifts:
+        if with_copies and self.config.heading_shifts:
             slices = self.heading_copies(slices)
-        phases = self.config.yaw_phases if copies else 1
+        phases = self.config.yaw_phases if with_copies else 1
         if phases > 1:
             slices = self.turned_phases(slices)
         copies = slices.shape[0]
