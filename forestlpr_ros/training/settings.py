@@ -5,7 +5,8 @@ changed without retraining.
 These settings only decide which copies of a BEV the network reads and how their descriptors
 are combined, so trained weights serve any of them; what changes is the descriptor (and its
 cost: ``heading_shifts`` of n values and P yaw phases cost (1 + 2 n) P passes, 2 n P without
-``heading_centre``, twice that with ``side_view``). The result
+``heading_centre``, twice that with ``side_view``, one more with ``side_view_copies``
+false). The result
 keeps the source's metadata and records the change and the source's weights digest under
 ``model_settings``.
 
