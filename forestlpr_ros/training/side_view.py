@@ -7,7 +7,8 @@ the same image twice), so a few axes hold almost all of them: this describes the
 worlds with the side view on and keeps the ``--dim`` leading axes of their descriptors
 (``model.side_view_dim``; the right singular vectors of the rows as they are, not centred:
 the search compares inner products, and a mean taken off would change them). Only the
-projection is fitted; the network's weights stay as they are.
+projection is fitted; the network's weights stay as they are. Fit it last: a later head
+(training.spectrum_head) or whitening changes the parts it projects.
 
     python -m forestlpr_ros.training.side_view \\
         --checkpoint forestlpr_ros/weights/forestlpr_cpu.pt \\
