@@ -64,8 +64,7 @@ def side_view_checkpoint(
     import torch
 
     from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
-    from forestlpr_ros.training.data import load_cached_dataset
-    from forestlpr_ros.training.heldout import cache_config, checkpoint_channels
+    from forestlpr_ros.training.heldout import cached_worlds, checkpoint_channels
     from forestlpr_ros.training.trainer import _describe_array, rebuilt
 
     loaded = load_checkpoint(checkpoint)
@@ -79,9 +78,8 @@ def side_view_checkpoint(
     )
     model = rebuilt(loaded.model, sided, config.bev.num_slices)
     dim = dim or model.whole_dim
-    base = cache_config(config)
+    base, sequences = cached_worlds(loaded, datasets, cache_dir, progress=progress)
     channels = checkpoint_channels(config, base)
-    sequences = load_cached_dataset(datasets, base, cache_dir, voxel_size=2.0, progress=progress)
     if not sequences:
         raise BadDataset(f'no sequences under {datasets!r}')
     log(f'describing {sum(len(s) for s in sequences)} submaps of {len(sequences)} sequences')

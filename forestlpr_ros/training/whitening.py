@@ -165,18 +165,16 @@ def whitened_checkpoint(
 
     from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
     from forestlpr_ros.training.augment import random_moves
-    from forestlpr_ros.training.data import load_cached_dataset
-    from forestlpr_ros.training.heldout import cache_config, checkpoint_channels
+    from forestlpr_ros.training.heldout import cached_worlds, checkpoint_channels
     from forestlpr_ros.training.trainer import _describe_array, rebuilt
 
     loaded = load_checkpoint(checkpoint)
     config = loaded.config
-    base = cache_config(config)
-    channels = checkpoint_channels(config, base)
     phases = yaw_phases or config.model.yaw_phases
     unwhitened, whitened_config = fit_configs(config.model, phases)
     model = rebuilt(loaded.model, unwhitened, config.bev.num_slices)
-    sequences = load_cached_dataset(datasets, base, cache_dir, voxel_size=2.0, progress=progress)
+    base, sequences = cached_worlds(loaded, datasets, cache_dir, progress=progress)
+    channels = checkpoint_channels(config, base)
     if not sequences:
         raise BadDataset(f'no sequences under {datasets!r}')
     described = [_describe_array(model, s.slices, channels) for s in sequences]
