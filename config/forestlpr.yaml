@@ -70,6 +70,7 @@ model:
   side_view_blank_deg: 120.0
   side_view_copies: true
   side_view_dim: 0
+  side_view_tokens: false
 database:
   index: flat
   hnsw_m: 32

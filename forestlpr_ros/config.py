@@ -226,9 +226,10 @@ class ModelConfig:
     opposite heading, the side of a place it did not see the first time: what both views
     hold are the side sectors, which the second part describes alone (with
     ``side_view_copies`` false in one pass, without the heading copies and yaw phases, at a
-    fraction of the cost). ``side_view_dim`` k > 0: the two parts projected on k axes
-    (fitted on training descriptors, forestlpr_ros.training.side_view), so that D, the
-    database and its searches stay as without the side view.
+    fraction of the cost; with ``side_view_tokens`` from the whole view's own tokens of the
+    side sectors, at no pass of its own). ``side_view_dim`` k > 0: the two parts projected
+    on k axes (fitted on training descriptors, forestlpr_ros.training.side_view), so that D,
+    the database and its searches stay as without the side view.
     """
 
     WHERE: ClassVar[str] = 'model'
@@ -305,6 +306,12 @@ class ModelConfig:
     side_view_dim: int = setting(
         0, '[0, 16384]', 'with side_view: axes the two parts are projected on (0: none, D doubles)'
     )
+    side_view_tokens: bool = setting(
+        False,
+        '',
+        "with side_view: the side part pooled from the whole view's tokens of the side sectors "
+        '(no passes of its own) instead of passes of the blanked BEV',
+    )
 
     def __post_init__(self) -> None:
         self.levels = tuple(self.levels)
@@ -355,6 +362,16 @@ class ModelConfig:
             'model.side_view_dim needs model.side_view > 0 (it projects the two parts)',
         )
         require(
+            not self.side_view_tokens or self.side_view_copies,
+            'model.side_view_tokens reads the tokens of the heading copies; '
+            'model.side_view_copies false describes the side view in a pass of its own',
+        )
+        require(
+            not self.side_view_tokens or self.canonical_yaw == 0,
+            'model.side_view_tokens needs model.canonical_yaw 0 (the sectors it keeps are '
+            "the sensor's)",
+        )
+        require(
             self.ring_spectrum == 0 or self.ring_spectrum_harmonics <= sectors // 2,
             f'model.ring_spectrum_harmonics must be at most half the {sectors} sectors, got '
             f'{self.ring_spectrum_harmonics!r}',
@@ -382,6 +399,7 @@ class ModelConfig:
             ring_spectrum_reduce=False,
             side_view=0.0,
             side_view_dim=0,
+            side_view_tokens=False,
         )
 
 

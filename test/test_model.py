@@ -625,6 +625,69 @@ def test_side_view_sits_beside_the_whole_descriptor_and_reads_the_sides_only():
             tiny('single', **bad)
 
 
+def test_side_view_from_the_tokens_keeps_the_side_sectors_at_no_extra_pass():
+    """``model.side_view_tokens``: the side part pools the whole view's own tokens of the side
+    sectors (12 sectors of 30 degrees: the two either side of left and of right for 120
+    degrees blanked front and rear), so the network runs no more passes; the whole part is
+    the plain model's; a turn by 180 degrees changes neither part, one by 90 degrees (which
+    the whole part does not see) changes the side part; the pooling ignores the dropped
+    tokens whatever they hold."""
+    from forestlpr_ros.training.trainer import transfer_weights
+
+    common = dict(
+        stem='polar',
+        pooling='rings',
+        image_size=48,
+        patch_size=4,
+        depth=2,
+        levels=(1, 2),
+        ring_spectrum=0.5,
+        ring_spectrum_harmonics=2,
+    )
+    plain = build_model(tiny('single', **common), 5, seed=0).eval()
+    sided = build_model(tiny('single', side_view=0.4, side_view_tokens=True, **common), 5).eval()
+    slices = F.avg_pool2d(bev_batch(2, 5, 48), 3, 1, 1) * 5.0
+    images = []
+    sided.backbone.patch_embed.register_forward_pre_hook(lambda _, x: images.append(len(x[0])))
+    with torch.no_grad():
+        plain.ring_projection.weight.normal_(0.0, 1.0)
+        transfer_weights(plain, sided)
+        keep = sided.side_tokens(48, torch.device('cpu'))
+        assert keep.shape == (1, 12 * 12)
+        kept_sectors = keep.reshape(12, 12)[3:].bool().all(dim=0)
+        assert kept_sectors.nonzero().flatten().tolist() == [0, 5, 6, 11]
+        assert not keep.reshape(12, 12)[:, [1, 2, 3, 4, 7, 8, 9, 10]].any()
+        out = sided(slices)
+        assert images == [2] and sided.output_dim == 2 * plain.output_dim == out.shape[1]
+        whole, side = out[:, : plain.output_dim], out[:, plain.output_dim :]
+        torch.testing.assert_close(whole, plain(slices) * math.sqrt(0.6), rtol=0, atol=1e-6)
+        assert float((whole * side).sum(-1).max()) / math.sqrt(0.24) < 0.999
+        half_turn = sided(torch.rot90(slices, 2, dims=(2, 3)))
+        torch.testing.assert_close(half_turn, out, rtol=0, atol=2e-5)
+        quarter = sided(torch.rot90(slices, 1, dims=(2, 3)))
+        torch.testing.assert_close(quarter[:, : plain.output_dim], whole, rtol=0, atol=2e-5)
+        assert float((quarter[:, plain.output_dim :] - side).abs().max()) > 1e-3
+        # the pooling reads the kept tokens only
+        fused = sided.fuse(sided.tokens(sided.images(slices)).reshape(2, 1, -1, 32 * 2))
+        noise = torch.randn_like(fused) * (1.0 - torch.cat([torch.ones(1, 2), keep], 1))[..., None]
+        keeps = keep.expand(2, -1)
+        torch.testing.assert_close(
+            sided.aggregate(fused + noise, 1, keeps), sided.aggregate(fused, 1, keeps)
+        )
+        ring_pooling = sided.ring_pooling
+        torch.testing.assert_close(
+            ring_pooling.spectrum((fused + noise)[:, 2:], 2, None, keeps),
+            ring_pooling.spectrum(fused[:, 2:], 2, None, keeps),
+        )
+        shifted = build_model(
+            dataclasses.replace(sided.config, heading_shifts=(2.0,), yaw_phases=2), 5
+        )
+        assert shifted.side_tokens(48, torch.device('cpu')).shape == (6, 12 * 12)
+    for bad in (dict(side_view_copies=False), dict(canonical_yaw=4)):
+        with pytest.raises(BadConfig, match='side_view_tokens'):
+            tiny('single', side_view=0.4, side_view_tokens=True, **common, **bad)
+
+
 def test_polar_image_rows_are_rings_and_a_turn_shifts_its_columns():
     from forestlpr_ros.model.network import PolarStem
 

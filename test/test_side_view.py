@@ -107,6 +107,19 @@ def test_the_command_fits_the_projection_into_a_checkpoint(tmp_path, capsys):
     assert code == 0 and json.loads(capsys.readouterr().out)['copies'] is False
     quick_model = load_checkpoint(quick).config.model
     assert (quick_model.side_view, quick_model.side_view_copies) == (0.3, False)
+    pooled = tmp_path / 'pooled.pt'
+    code = main(['--checkpoint', str(source), '--dataset', roots[0], '--dataset', roots[1],
+                 '--cache-dir', str(tmp_path / 'cache'), '--out', str(pooled), '--tokens',
+                 '--weight', '0.35', '--json'])  # fmt: skip
+    assert code == 0 and json.loads(capsys.readouterr().out)['tokens'] is True
+    tokens = load_checkpoint(pooled)
+    assert (tokens.config.model.side_view, tokens.config.model.side_view_tokens) == (0.35, True)
+    with torch.no_grad():
+        assert tokens.model(torch.rand(2, 5, 40, 40)).shape == (2, 16)
+    both = ['--tokens', '--one-pass']
+    assert main(['--checkpoint', str(source), '--dataset', roots[0], '--cache-dir',
+                 str(tmp_path / 'cache'), '--out', str(out), *both]) == 2  # fmt: skip
+    assert 'side_view_tokens' in capsys.readouterr().err
     assert main(['--checkpoint', str(source), '--dataset', roots[0], '--cache-dir',
                  str(tmp_path / 'cache'), '--out', str(out), '--dim', '999']) == 2  # fmt: skip
     assert 'exceeds' in capsys.readouterr().err

@@ -55,6 +55,7 @@ LATER_MODEL_SETTINGS: dict[str, Any] = {
     'side_view_blank_deg': 120.0,
     'side_view_dim': 0,
     'side_view_copies': True,
+    'side_view_tokens': False,
 }
 
 

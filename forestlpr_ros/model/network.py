@@ -165,9 +165,11 @@ class RingPooling(nn.Module):
         self.reduce = nn.Linear(token_dim, reduced)
         self.output_dim = rings * reduced * (2 + frequencies)
 
-    def forward(self, patches: torch.Tensor) -> torch.Tensor:
+    def forward(self, patches: torch.Tensor, keep: torch.Tensor | None = None) -> torch.Tensor:
+        """``keep`` ``(B, R * S)`` 1 / 0: the tokens read (the others count as zero after
+        the reduction)."""
         batch = patches.shape[0]
-        x = self.reduce(patches).reshape(batch, self.rings, self.sectors, -1)
+        x = _kept(self.reduce(patches), keep).reshape(batch, self.rings, self.sectors, -1)
         parts = [x.mean(dim=2), x.amax(dim=2)]
         if self.frequencies:
             angle = torch.arange(self.sectors, device=x.device, dtype=torch.float32)
@@ -190,22 +192,29 @@ class RingPooling(nn.Module):
         patches: torch.Tensor,
         harmonics: int,
         reduction: tuple[torch.Tensor, torch.Tensor] | None = None,
+        keep: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """``(B, R * S, F)`` -> ``(B, R * (K + 1) * E)`` unit rows: per ring and reduced
         channel the magnitudes of circular harmonics 0..K over the sectors. The mean and the
         first harmonics above summarise a ring; the higher ones keep how its content is laid
         out around the sensor (trunks every 60 degrees or one cluster), which tells apart two
         places of one forest a few metres apart, where GeM sees the same trees. ``reduction``
-        (weight (E, F), bias (E,)): another reduction of the tokens than :attr:`reduce`."""
+        (weight (E, F), bias (E,)): another reduction of the tokens than :attr:`reduce`;
+        ``keep`` as in :meth:`forward`."""
         batch = patches.shape[0]
         if reduction is None:
             x = self.reduce(patches)
         else:
             weight, bias = reduction
             x = F.linear(patches, weight.to(patches.dtype), bias.to(patches.dtype))
-        x = x.reshape(batch, self.rings, self.sectors, -1)
+        x = _kept(x, keep).reshape(batch, self.rings, self.sectors, -1)
         spectra = torch.fft.rfft(x.float(), dim=2)[:, :, : harmonics + 1].abs()
         return F.normalize(spectra.flatten(1), dim=-1).to(patches.dtype)
+
+
+def _kept(tokens: torch.Tensor, keep: torch.Tensor | None) -> torch.Tensor:
+    """``(B, N, F)`` tokens with those where ``keep`` ``(B, N)`` is 0 set to zero."""
+    return tokens if keep is None else tokens * keep.to(tokens.dtype)[..., None]
 
 
 def merge_slices(slices: torch.Tensor) -> torch.Tensor:
@@ -617,15 +626,20 @@ class ForestLPR(nn.Module):
             return tokens.amax(dim=1)
         return tokens[:, 0]
 
-    def aggregate(self, tokens: torch.Tensor, phases: int = 1) -> torch.Tensor:
+    def aggregate(
+        self, tokens: torch.Tensor, phases: int = 1, keep: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Fused tokens ``(B, T, F)`` -> ``G`` ``(B, D)`` (paper Eq. 5-6); with ``phases`` P,
         the batch holds P turned copies of B / P submaps, phase-major, whose descriptors are
-        averaged before the whitening."""
-        global_feature = torch.cat([tokens[:, 0], tokens[:, 1], self.gem(tokens[:, 2:])], dim=-1)
+        averaged before the whitening. ``keep`` ``(B, T - 2)`` 1 / 0: pool only those patch
+        tokens, without the [class] and [distillation] tokens (they attended to all)."""
+        patches = _kept(tokens[:, 2:], keep)
+        prefix = tokens[:, :2] if keep is None else torch.zeros_like(tokens[:, :2])
+        global_feature = torch.cat([prefix[:, 0], prefix[:, 1], self.gem(patches)], dim=-1)
         global_feature = F.normalize(global_feature, dim=-1)
         descriptor = self.projection(global_feature)
         if self.ring_pooling is not None:
-            rings = F.normalize(self.ring_pooling(tokens[:, 2:]), dim=-1)
+            rings = F.normalize(self.ring_pooling(tokens[:, 2:], keep), dim=-1)
             descriptor = descriptor + self.ring_projection(rings)
         descriptor = F.normalize(descriptor, dim=-1)
         descriptor = mean_of_copies(descriptor, descriptor.shape[0] // phases)
@@ -637,10 +651,16 @@ class ForestLPR(nn.Module):
         return descriptor
 
     def forward(self, slices: torch.Tensor) -> torch.Tensor:
-        weight = self.config.side_view
-        if not weight:
+        if not self.config.side_view:
             descriptor, fused, batch = self._pooled_and_fused(slices)
             return self._with_spectrum(descriptor, fused, batch)
+        if self.config.side_view_tokens:
+            descriptor, fused, batch = self._pooled_and_fused(slices)
+            whole = self._with_spectrum(descriptor, fused, batch)
+            keep = self.side_tokens(slices.shape[-1], slices.device).repeat_interleave(batch, 0)
+            pooled = mean_of_copies(self.aggregate(fused, self.config.yaw_phases, keep), batch)
+            side = self._with_spectrum(pooled, fused, batch, keep)
+            return self._side_view_combined(whole, side)
         mask = side_view_mask(slices.shape[-1], self.config.side_view_blank_deg, slices.device)
         blanked = slices * mask.to(slices.dtype)
         if self.config.side_view_copies:
@@ -649,10 +669,32 @@ class ForestLPR(nn.Module):
         else:
             whole = self._with_spectrum(*self._pooled_and_fused(slices))
             side = self._with_spectrum(*self._pooled_and_fused(blanked, with_copies=False))
+        return self._side_view_combined(whole, side)
+
+    def _side_view_combined(self, whole: torch.Tensor, side: torch.Tensor) -> torch.Tensor:
+        weight = self.config.side_view
         both = torch.cat([whole * math.sqrt(1.0 - weight), side * math.sqrt(weight)], dim=-1)
         if not self.config.side_view_dim:
             return both
         return F.normalize(both @ self.side_view_projection.to(both.dtype).T, dim=-1)
+
+    def side_tokens(self, size: int, device: torch.device) -> torch.Tensor:
+        """``(Q, N)`` 1 / 0 per copy (heading copies and yaw phases, copy-major, as
+        :meth:`_pooled_and_fused` makes them) and patch token: the tokens whose cells lie
+        mostly outside the front and rear sectors of ``model.side_view_blank_deg``
+        (``model.side_view_tokens``), for a ``size`` x ``size`` BEV."""
+        mask = side_view_mask(size, self.config.side_view_blank_deg, device)[None, None]
+        if self.config.heading_shifts:
+            mask = self.heading_copies(mask)
+        if self.config.yaw_phases > 1:
+            mask = self.turned_phases(mask)
+        image = self.config.image_size
+        if size != image:
+            mask = F.interpolate(mask, size=(image, image), mode='bilinear', align_corners=False)
+        if self.config.stem == 'polar':
+            mask = self.backbone.patch_embed.proj.polar(mask)
+        share = F.avg_pool2d(mask, self.config.patch_size).flatten(1)
+        return (share > 0.5).float()
 
     def forward_with_tokens(self, slices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The descriptor and the tokens its ring spectra read, ``(B, Q, R * S, F)`` for the
@@ -679,11 +721,13 @@ class ForestLPR(nn.Module):
         copy_major: torch.Tensor,
         batch: int,
         reduction: tuple[torch.Tensor, torch.Tensor] | None,
+        keep: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """``(Q B, R * S, F)`` copy-major tokens -> ``(B, K)``: the unit raw spectra of every
-        heading copy and phase, averaged like the pooled part."""
+        heading copy and phase, averaged like the pooled part (``keep``: of those tokens)."""
         harmonics = self.config.ring_spectrum_harmonics
-        return mean_of_copies(self.ring_pooling.spectrum(copy_major, harmonics, reduction), batch)
+        spectra = self.ring_pooling.spectrum(copy_major, harmonics, reduction, keep)
+        return mean_of_copies(spectra, batch)
 
     def _pooled_and_fused(
         self, slices: torch.Tensor, with_copies: bool = True
@@ -707,13 +751,19 @@ class ForestLPR(nn.Module):
         descriptor = self.aggregate(fused, phases)
         return mean_of_copies(descriptor, batch), fused, batch
 
-    def _with_spectrum(self, descriptor: torch.Tensor, fused: torch.Tensor, batch: int):
+    def _with_spectrum(
+        self,
+        descriptor: torch.Tensor,
+        fused: torch.Tensor,
+        batch: int,
+        keep: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """The pooled descriptor beside the ring spectra of every copy's tokens (with
-        ``model.ring_spectrum``), or alone."""
+        ``model.ring_spectrum``; ``keep``: of those tokens), or alone."""
         weight = self.config.ring_spectrum
         if not weight or self.ring_pooling is None:
             return descriptor
-        spectrum = self._copies_spectra(fused[:, 2:], batch, self.spectrum_reduction())
+        spectrum = self._copies_spectra(fused[:, 2:], batch, self.spectrum_reduction(), keep)
         if self.config.ring_spectrum_dim:
             spectrum = self.project_spectrum(spectrum)
         return torch.cat(

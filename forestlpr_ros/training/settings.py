@@ -6,7 +6,7 @@ These settings only decide which copies of a BEV the network reads and how their
 are combined, so trained weights serve any of them; what changes is the descriptor (and its
 cost: ``heading_shifts`` of n values and P yaw phases cost (1 + 2 n) P passes, 2 n P without
 ``heading_centre``, twice that with ``side_view``, one more with ``side_view_copies``
-false). The result
+false, none more with ``side_view_tokens``). The result
 keeps the source's metadata and records the change and the source's weights digest under
 ``model_settings``.
 
@@ -34,6 +34,7 @@ TEST_TIME_SETTINGS = (
     'side_view',
     'side_view_blank_deg',
     'side_view_copies',
+    'side_view_tokens',
     'yaw_phases',
 )
 

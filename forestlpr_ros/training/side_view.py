@@ -54,11 +54,13 @@ def side_view_checkpoint(
     blank_deg: float = 120.0,
     dim: int = 0,
     copies: bool = True,
+    tokens: bool = False,
     progress: bool = False,
     log: Callable[[str], None] = lambda _: None,
 ) -> dict[str, Any]:
     """``checkpoint`` with ``model.side_view`` ``weight`` (front and rear ``blank_deg``
-    blanked; ``copies`` false: in one pass) and its projection on ``dim`` axes (0: the
+    blanked; ``copies`` false: in one pass; ``tokens``: pooled from the whole view's tokens)
+    and its projection on ``dim`` axes (0: the
     descriptor size without the side view) fitted on ``datasets``, saved to ``out``
     (atomically); returns what was fitted (also in its metadata)."""
     import torch
@@ -74,6 +76,7 @@ def side_view_checkpoint(
         side_view=weight,
         side_view_blank_deg=blank_deg,
         side_view_copies=copies,
+        side_view_tokens=tokens,
         side_view_dim=0,
     )
     model = rebuilt(loaded.model, sided, config.bev.num_slices)
@@ -98,6 +101,7 @@ def side_view_checkpoint(
         'weight': weight,
         'blank_deg': blank_deg,
         'copies': copies,
+        'tokens': tokens,
         'dim': dim,
         'kept': kept,
     }
@@ -123,6 +127,12 @@ def main(argv: list[str] | None = None) -> int:
         action='store_true',
         help='model.side_view_copies false: the side view in one pass of the blanked BEV',
     )
+    parser.add_argument(
+        '--tokens',
+        action='store_true',
+        help="model.side_view_tokens: the side part pooled from the whole view's tokens "
+        '(no passes of its own)',
+    )
     parser.add_argument('--threads', type=int, default=0)
     parser.add_argument('--json', action='store_true', help='print what was fitted')
     args = parser.parse_args(argv)
@@ -140,6 +150,7 @@ def main(argv: list[str] | None = None) -> int:
             blank_deg=args.blank_deg,
             dim=args.dim,
             copies=not args.one_pass,
+            tokens=args.tokens,
             progress=sys.stderr.isatty(),
             log=lambda line: print(line, file=sys.stderr, flush=True),
         )
