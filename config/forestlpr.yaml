@@ -66,11 +66,11 @@ model:
   ring_spectrum_harmonics: 6
   ring_spectrum_dim: 256
   ring_spectrum_reduce: true
-  side_view: 0.0
+  side_view: 0.35
   side_view_blank_deg: 120.0
   side_view_copies: true
-  side_view_dim: 0
-  side_view_tokens: false
+  side_view_dim: 768
+  side_view_tokens: true
 database:
   index: flat
   hnsw_m: 32

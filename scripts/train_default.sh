@@ -15,7 +15,7 @@
 #   scripts/train_default.sh distill    # teach one pass the yaw-averaged descriptor, whiten it
 #   scripts/train_default.sh compress   # session 10: 4 of the 12 blocks, 3 passes
 #   scripts/train_default.sh finetune   # session 12: session 10's weights trained further as run
-#   scripts/train_default.sh spectrum_head  # the shipped weights: session 12's + a spectrum head
+#   scripts/train_default.sh spectrum_head  # the shipped weights: session 12's, head, side view
 #   scripts/train_default.sh same_world # session 22: the shipped weights trained further on
 #                                       # batches of two worlds (not shipped: no gain)
 #
@@ -343,18 +343,22 @@ finetune() {
 # two phases (6 GB of tokens) 37 min, the shipped weights to the bit (session 18);
 # session 16's recipe 1 min 3 s there, 4 min 6 s on the 2-core AMD EPYC. The result is the
 # same to the last bit only on the same CPU kind (the fp32 kernels differ between them).
-# SPECTRUM_SIDE_VIEW=0.5 (session 23's option, not the shipped default: twice the model's
-# time) then turns on the side view (model.side_view 0.5: the descriptor of the BEV with its
-# front and rear 120 degrees blanked beside the whole one, the two projected back on 768
-# axes fitted on the descriptors of the same 16 worlds, forestlpr_ros.training.side_view;
-# the network's weights as they were; 6 min on the 2-core AMX Xeon):
-# $SPECTRUM_OUT/shipped_side.pt.
+# Then the side view (session 24, the shipped default: SPECTRUM_SIDE_VIEW=0.35 with
+# SPECTRUM_SIDE_FORM=tokens): model.side_view 0.35, the descriptor pooled from the network's
+# own tokens of the side sectors (front and rear 120 degrees left out) beside the whole one,
+# the two projected back on 768 axes fitted on the descriptors of the same 16 worlds
+# (forestlpr_ros.training.side_view; the network's weights as they were; 3 min 15 s on the
+# 2-core AMX Xeon): $SPECTRUM_OUT/shipped_side.pt, the shipped file (digest
+# dd8cbb0aabe10c53) once `evaluate` has recorded its operating point. SPECTRUM_SIDE_FORM=passes
+# with SPECTRUM_SIDE_VIEW=0.5 is session 23's form (the blanked BEV through the network
+# again, twelve passes, 6 min); SPECTRUM_SIDE_VIEW=0 stops at the head (session 18's file).
 SPECTRUM_FROM=${SPECTRUM_FROM:-}
 SPECTRUM_FROM_COMMIT=${SPECTRUM_FROM_COMMIT:-5577e03}
 SPECTRUM_SEEDS=${SPECTRUM_SEEDS:-"101 102 103 104"}
 SPECTRUM_OUT=${SPECTRUM_OUT:-$RUNS/spectrum_head}
 SPECTRUM_PHASES=${SPECTRUM_PHASES:-2}
-SPECTRUM_SIDE_VIEW=${SPECTRUM_SIDE_VIEW:-0}
+SPECTRUM_SIDE_VIEW=${SPECTRUM_SIDE_VIEW:-0.35}
+SPECTRUM_SIDE_FORM=${SPECTRUM_SIDE_FORM:-tokens}
 
 spectrum_head() {
   mkdir -p "$SPECTRUM_OUT"
@@ -372,10 +376,12 @@ spectrum_head() {
     --dim 256 --weight 0.7 --steps 3000 --lr 1e-4 --threshold-weight 1 --learn-reduce \
     --time-window-s "$TIME_WINDOW_S" --threads "${CAMPAIGN_THREADS:-2}" --json > "$SPECTRUM_OUT/fit.json"
   if [ "$SPECTRUM_SIDE_VIEW" != 0 ]; then
+    local form=()
+    [ "$SPECTRUM_SIDE_FORM" = tokens ] && form=(--tokens)
     $NICE $PY -m forestlpr_ros.training.side_view --checkpoint "$SPECTRUM_OUT/shipped.pt" \
       "${WORLDS[@]}" --cache-dir "$CACHE" --weight "$SPECTRUM_SIDE_VIEW" --blank-deg 120 \
-      --threads "${CAMPAIGN_THREADS:-2}" --out "$SPECTRUM_OUT/shipped_side.pt" --json \
-      > "$SPECTRUM_OUT/side_view.json"
+      "${form[@]}" --threads "${CAMPAIGN_THREADS:-2}" --out "$SPECTRUM_OUT/shipped_side.pt" \
+      --json > "$SPECTRUM_OUT/side_view.json"
   fi
 }
 
