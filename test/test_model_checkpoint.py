@@ -210,7 +210,7 @@ def test_operating_point_is_written_into_the_checkpoint(saved, tmp_path):
     assert loaded.metadata['steps'] == metadata['steps']
     with pytest.raises(BadDataset):
         read_operating_point(results, 'other')
-    assert main(['--checkpoint', str(path), '--results', str(tmp_path / 'missing.json')]) == 1
+    assert main(['--checkpoint', str(path), '--results', str(tmp_path / 'missing.json')]) == 2
     recorded = dict(point, threshold=0.5)
     results.write_text(json.dumps({'operating_point': {'forestlpr': recorded}}))
     assert main(['--checkpoint', str(path), '--results', str(results), '--record-only']) == 0

@@ -17,7 +17,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from forestlpr_ros.errors import ForestLPRError
+from forestlpr_ros.training import tool
 
 
 def with_canonical_yaw(checkpoint: str | Path, order: int, out: str | Path) -> str:
@@ -34,13 +34,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--order', type=int, default=12, help='the harmonic K (0: off)')
     parser.add_argument('--out', required=True, metavar='FILE')
     args = parser.parse_args(argv)
-    try:
-        digest = with_canonical_yaw(args.checkpoint, args.order, args.out)
-    except ForestLPRError as err:
-        print(f'error: {err}', file=sys.stderr)
-        return 2
-    print(f'{args.out}: model.canonical_yaw {args.order}, weights {digest}')
-    return 0
+    return tool.run_tool(
+        lambda: with_canonical_yaw(args.checkpoint, args.order, args.out),
+        lambda digest: print(f'{args.out}: model.canonical_yaw {args.order}, weights {digest}'),
+    )
 
 
 if __name__ == '__main__':

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from forestlpr_ros.errors import BadDataset
+from forestlpr_ros.training import tool
 
 
 def learning_curve(run_dir: str | Path) -> list[dict[str, Any]]:
@@ -67,13 +68,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('runs', nargs='+', metavar='RUN_DIR')
     parser.add_argument('--json', action='store_true', help='JSON instead of a markdown table')
     args = parser.parse_args(argv)
-    try:
-        curves = {Path(run).name: learning_curve(run) for run in args.runs}
-    except BadDataset as err:
-        print(f'error: {err}', file=sys.stderr)
-        return 2
-    print(json.dumps(curves, indent=1) if args.json else markdown(curves))
-    return 0
+    return tool.run_tool(
+        lambda: {Path(run).name: learning_curve(run) for run in args.runs},
+        tool.print_result if args.json else lambda curves: print(markdown(curves)),
+    )
 
 
 if __name__ == '__main__':

@@ -57,8 +57,9 @@ from typing import Any
 
 import numpy as np
 
-from forestlpr_ros.errors import BadCheckpoint, BadDataset, ForestLPRError
+from forestlpr_ros.errors import BadCheckpoint, BadDataset
 from forestlpr_ros.io.atomic import atomic_open, atomic_write_text
+from forestlpr_ros.training import tool
 
 TARGETS_FILE = 'targets.npy'
 TARGETS_META = 'targets.json'
@@ -454,13 +455,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--save-every', type=int, default=25)
     parser.add_argument('--probe-every', type=int, default=50)
     parser.add_argument('--seed', type=int, default=0)
-    parser.add_argument('--threads', type=int, default=0)
+    tool.add_threads_option(parser)
     parser.add_argument('--resume', action='store_true')
     args = parser.parse_args(argv)
-    if args.threads > 0:
-        import torch
-
-        torch.set_num_threads(args.threads)
+    tool.use_threads(args.threads)
     log_path = Path(args.out) / 'log.jsonl'
 
     def log(line: str) -> None:
@@ -469,7 +467,7 @@ def main(argv: list[str] | None = None) -> int:
             with open(log_path, 'a') as handle:
                 handle.write(line + '\n')
 
-    try:
+    def run() -> None:
         from forestlpr_ros.model.checkpoint import load_checkpoint
         from forestlpr_ros.training.data import load_cached_dataset
         from forestlpr_ros.training.heldout import cache_config
@@ -500,10 +498,8 @@ def main(argv: list[str] | None = None) -> int:
             resume=args.resume,
             log=log,
         )
-    except ForestLPRError as err:
-        print(f'error: {err}', file=sys.stderr)
-        return 2
-    return 0
+
+    return tool.run_tool(run)
 
 
 if __name__ == '__main__':

@@ -16,12 +16,13 @@ the query, the distance the training's negatives (> 25 m) never reach within a w
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from forestlpr_ros.training import tool
 
 #: Distance bins (m) of the errors and of the similarity table.
 BINS_M = (0.0, 3.0, 5.0, 8.0, 15.0, 25.0, 40.0, float('inf'))
@@ -132,8 +133,6 @@ def checkpoint_errors(
 
 
 def main(argv: list[str] | None = None) -> int:
-    from forestlpr_ros.errors import ForestLPRError
-
     parser = argparse.ArgumentParser(
         prog='python -m forestlpr_ros.training.errors', description=__doc__.splitlines()[0]
     )
@@ -143,19 +142,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--time-window-s', type=float, default=30.0)
     parser.add_argument('--json', action='store_true')
     args = parser.parse_args(argv)
-    try:
-        report = checkpoint_errors(
+    return tool.run_tool(
+        lambda: checkpoint_errors(
             args.checkpoint,
             args.dataset,
             str(Path(args.cache_dir)),
             time_window_s=args.time_window_s,
-        )
-    except ForestLPRError as err:
-        print(f'error: {err}', file=sys.stderr)
-        return 2
-    if args.json:
-        print(json.dumps(report, indent=1))
-        return 0
+        ),
+        tool.print_result if args.json else print_report,
+    )
+
+
+def print_report(report: dict[str, Any]) -> None:
+    """:func:`checkpoint_errors`' report, a line per sequence and per distance bin."""
     for label, row in report['sequences'].items():
         print(
             f'{label}: R@1 {row["r1"]:.3f}, max F1 {row["f1"]:.3f}; missed revisits by m '
@@ -164,7 +163,6 @@ def main(argv: list[str] | None = None) -> int:
         )
     for label, row in report['similarity_by_m'].items():
         print(f'similarity {label}: {row["pairs"]} pairs, quartiles {row["quartiles"]}')
-    return 0
 
 
 if __name__ == '__main__':

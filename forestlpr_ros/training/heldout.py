@@ -17,13 +17,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 from pathlib import Path
 from typing import Any
 
 from forestlpr_ros.config import ForestLPRConfig
-from forestlpr_ros.errors import BadCheckpoint, ForestLPRError
+from forestlpr_ros.errors import BadCheckpoint
+from forestlpr_ros.training import tool
 from forestlpr_ros.training.data import band_bev_config, load_cached_dataset, stage_channels
 
 
@@ -113,27 +113,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--time-window-s', type=float, default=30.0)
     parser.add_argument('--threshold-m', type=float, default=3.0)
     parser.add_argument('--workers', type=int, default=1)
-    parser.add_argument('--threads', type=int, default=0)
+    tool.add_threads_option(parser)
     args = parser.parse_args(argv)
-    if args.threads > 0:
-        import torch
-
-        torch.set_num_threads(args.threads)
-    try:
-        scores = score_checkpoints(
+    tool.use_threads(args.threads)
+    return tool.run_tool(
+        lambda: score_checkpoints(
             args.checkpoint,
             args.dataset,
             str(Path(args.cache_dir)),
             time_window_s=args.time_window_s,
             threshold_m=args.threshold_m,
             workers=args.workers,
-            progress=sys.stderr.isatty(),
-        )
-    except ForestLPRError as err:
-        print(f'error: {err}', file=sys.stderr)
-        return 2
-    print(json.dumps(scores, indent=1))
-    return 0
+            progress=tool.progress_wanted(),
+        ),
+        tool.print_result,
+    )
 
 
 if __name__ == '__main__':

@@ -24,6 +24,7 @@ from typing import Any
 from forestlpr_ros.config import with_overrides
 from forestlpr_ros.errors import BadDataset, ForestLPRError
 from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
+from forestlpr_ros.training import tool
 
 
 def read_operating_point(results: str | Path, method: str = 'forestlpr') -> dict[str, Any]:
@@ -66,19 +67,21 @@ def main(argv: list[str] | None = None) -> int:
         help='keep policy.distance_threshold; only record the point in the metadata',
     )
     args = parser.parse_args(argv)
-    try:
+
+    def write() -> tuple[dict[str, Any], float]:
         point = read_operating_point(args.results, args.method)
-        threshold = write_operating_point(args.checkpoint, point, record_only=args.record_only)
-    except ForestLPRError as err:
-        print(f'error: {err}', file=sys.stderr)
-        return 1
-    print(
-        f'{args.checkpoint}: policy.distance_threshold = {threshold:.4f}; max-F1 point '
-        f'{point["threshold"]:.4f} (max F1 {100 * point["f1"]:.2f} %, '
-        f'precision {100 * point["precision"]:.2f} %, '
-        f'recall {100 * point["recall"]:.2f} %, {point["queries"]} queries)'
-    )
-    return 0
+        return point, write_operating_point(args.checkpoint, point, record_only=args.record_only)
+
+    def report(written: tuple[dict[str, Any], float]) -> None:
+        point, threshold = written
+        print(
+            f'{args.checkpoint}: policy.distance_threshold = {threshold:.4f}; max-F1 point '
+            f'{point["threshold"]:.4f} (max F1 {100 * point["f1"]:.2f} %, '
+            f'precision {100 * point["precision"]:.2f} %, '
+            f'recall {100 * point["recall"]:.2f} %, {point["queries"]} queries)'
+        )
+
+    return tool.run_tool(write, report)
 
 
 if __name__ == '__main__':

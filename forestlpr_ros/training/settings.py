@@ -23,7 +23,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from forestlpr_ros.errors import BadConfig, ForestLPRError
+from forestlpr_ros.errors import BadConfig
+from forestlpr_ros.training import tool
 
 TEST_TIME_SETTINGS = (
     'canonical_yaw',
@@ -89,15 +90,17 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument('--out', required=True, metavar='FILE')
     args = parser.parse_args(argv)
-    try:
+
+    def change() -> tuple[dict[str, Any], str]:
         changes = dict(parse_setting(text) for text in args.settings)
-        digest = with_model_settings(args.checkpoint, changes, args.out)
-    except ForestLPRError as err:
-        print(f'error: {err}', file=sys.stderr)
-        return 2
-    shown = ', '.join(f'model.{key} {value!r}' for key, value in changes.items())
-    print(f'{args.out}: {shown}, weights {digest}')
-    return 0
+        return changes, with_model_settings(args.checkpoint, changes, args.out)
+
+    def report(changed: tuple[dict[str, Any], str]) -> None:
+        changes, digest = changed
+        shown = ', '.join(f'model.{key} {value!r}' for key, value in changes.items())
+        print(f'{args.out}: {shown}, weights {digest}')
+
+    return tool.run_tool(change, report)
 
 
 if __name__ == '__main__':

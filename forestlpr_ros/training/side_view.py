@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -28,7 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from forestlpr_ros.errors import BadDataset, ForestLPRError
+from forestlpr_ros.errors import BadDataset
+from forestlpr_ros.training import tool
 
 
 def fit_projection(descriptors: np.ndarray, dim: int) -> tuple[np.ndarray, float]:
@@ -133,15 +133,12 @@ def main(argv: list[str] | None = None) -> int:
         help="model.side_view_tokens: the side part pooled from the whole view's tokens "
         '(no passes of its own)',
     )
-    parser.add_argument('--threads', type=int, default=0)
+    tool.add_threads_option(parser)
     parser.add_argument('--json', action='store_true', help='print what was fitted')
     args = parser.parse_args(argv)
-    if args.threads > 0:
-        import torch
-
-        torch.set_num_threads(args.threads)
-    try:
-        fitted = side_view_checkpoint(
+    tool.use_threads(args.threads)
+    return tool.run_tool(
+        lambda: side_view_checkpoint(
             args.checkpoint,
             args.dataset,
             args.cache_dir,
@@ -151,17 +148,16 @@ def main(argv: list[str] | None = None) -> int:
             dim=args.dim,
             copies=not args.one_pass,
             tokens=args.tokens,
-            progress=sys.stderr.isatty(),
-            log=lambda line: print(line, file=sys.stderr, flush=True),
-        )
-    except ForestLPRError as err:
-        print(f'error: {err}', file=sys.stderr)
-        return 2
-    if args.json:
-        print(json.dumps(fitted, indent=1))
-    else:
-        print(f'{args.out}: side view {fitted["weight"]}, {fitted["dim"]} axes')
-    return 0
+            progress=tool.progress_wanted(),
+            log=tool.log_to_stderr,
+        ),
+        tool.print_result if args.json else lambda fitted: print(f'{args.out}: {summary(fitted)}'),
+    )
+
+
+def summary(fitted: dict[str, Any]) -> str:
+    form = 'from the tokens' if fitted['tokens'] else 'in passes of its own'
+    return f'side view {fitted["weight"]} {form}, {fitted["dim"]} axes'
 
 
 if __name__ == '__main__':

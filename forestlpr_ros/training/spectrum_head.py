@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 import sys
 import time
@@ -46,8 +45,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from forestlpr_ros.errors import BadDataset, ForestLPRError
+from forestlpr_ros.errors import BadDataset
 from forestlpr_ros.schema import check_section, require, setting
+from forestlpr_ros.training import tool
 
 
 @dataclasses.dataclass(frozen=True)
@@ -494,7 +494,7 @@ def main(argv: list[str] | None = None) -> int:
             kind = {'type': type(field.default)}
         parser.add_argument(flag, default=field.default, help=field.metadata['doc'], **kind)
     parser.add_argument('--time-window-s', type=float, default=30.0)
-    parser.add_argument('--threads', type=int, default=0)
+    tool.add_threads_option(parser)
     parser.add_argument('--json', action='store_true', help='print the fit (with its curve)')
     parser.add_argument(
         '--start-from-head',
@@ -502,15 +502,13 @@ def main(argv: list[str] | None = None) -> int:
         help="continue from the checkpoint's own head (a longer fit in a later run)",
     )
     args = parser.parse_args(argv)
-    if args.threads > 0:
-        import torch
+    tool.use_threads(args.threads)
 
-        torch.set_num_threads(args.threads)
-    try:
+    def fit() -> dict[str, Any]:
         settings = HeadSettings(
             **{f.name: getattr(args, f.name) for f in dataclasses.fields(HeadSettings)}
         )
-        fitted = spectrum_head_checkpoint(
+        return spectrum_head_checkpoint(
             args.checkpoint,
             args.dataset,
             args.val_dataset,
@@ -518,19 +516,16 @@ def main(argv: list[str] | None = None) -> int:
             args.out,
             settings,
             time_window_s=args.time_window_s,
-            progress=sys.stderr.isatty(),
-            log=lambda line: print(line, file=sys.stderr, flush=True),
+            progress=tool.progress_wanted(),
+            log=tool.log_to_stderr,
             start_from_head=args.start_from_head,
         )
-    except ForestLPRError as err:
-        print(f'error: {err}', file=sys.stderr)
-        return 2
-    if args.json:
-        print(json.dumps(fitted, indent=1))
-    else:
+
+    def report(fitted: dict[str, Any]) -> None:
         best = fitted['validation']
         print(f'best step {fitted["step"]}: validation score {best["score"]:.4f} -> {args.out}')
-    return 0
+
+    return tool.run_tool(fit, tool.print_result if args.json else report)
 
 
 if __name__ == '__main__':

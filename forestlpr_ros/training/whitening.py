@@ -34,14 +34,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from forestlpr_ros.errors import BadDataset, ForestLPRError
+from forestlpr_ros.errors import BadDataset
+from forestlpr_ros.training import tool
 
 SHIFT_DIRECTIONS = ('any', 'heading')
 
@@ -261,14 +261,11 @@ def main(argv: list[str] | None = None) -> int:
         default='any',
         help="moved copies in any direction or along the sensor's heading only",
     )
-    parser.add_argument('--threads', type=int, default=0)
+    tool.add_threads_option(parser)
     args = parser.parse_args(argv)
-    if args.threads > 0:
-        import torch
-
-        torch.set_num_threads(args.threads)
-    try:
-        fitted = whitened_checkpoint(
+    tool.use_threads(args.threads)
+    return tool.run_tool(
+        lambda: whitened_checkpoint(
             args.checkpoint,
             args.dataset,
             args.cache_dir,
@@ -282,13 +279,10 @@ def main(argv: list[str] | None = None) -> int:
             shift_pairs=args.shift_pairs,
             shift_m=args.shift_m,
             shift_along=args.shift_along,
-            progress=sys.stderr.isatty(),
-        )
-    except ForestLPRError as err:
-        print(f'error: {err}', file=sys.stderr)
-        return 2
-    print(json.dumps(fitted, indent=1))
-    return 0
+            progress=tool.progress_wanted(),
+        ),
+        tool.print_result,
+    )
 
 
 if __name__ == '__main__':

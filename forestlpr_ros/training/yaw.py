@@ -12,13 +12,15 @@ issue asks for a mean of >= 0.97.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from forestlpr_ros.errors import BadDataset
+from forestlpr_ros.training import tool
 
 
 def rotate_z(points: np.ndarray, angle: float) -> np.ndarray:
@@ -80,25 +82,28 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--angles', type=int, default=8, help='rotations, evenly over 360 deg')
     parser.add_argument('--json', action='store_true')
     args = parser.parse_args(argv)
-    sequences = [load_sequence(info) for info in find_sequences(args.dataset)]
-    per_sequence = max(1, math.ceil(args.count / len(sequences)))
-    clouds = []
-    for sequence in sequences:
-        for index in np.linspace(0, len(sequence) - 1, per_sequence).astype(int):
-            if len(clouds) < args.count:
-                clouds.append(sequence.load_points(int(index)))
-    angles = 2 * math.pi * np.arange(1, args.angles + 1) / (args.angles + 1)
-    result = yaw_invariance(args.checkpoint, clouds, angles)
-    if args.json:
-        json.dump(result, sys.stdout)
-        sys.stdout.write('\n')
-    else:
+
+    def measure() -> dict[str, Any]:
+        sequences = [load_sequence(info) for info in find_sequences(args.dataset)]
+        if not sequences:
+            raise BadDataset(f'no sequences under {args.dataset!r}')
+        per_sequence = max(1, math.ceil(args.count / len(sequences)))
+        clouds = []
+        for sequence in sequences:
+            for index in np.linspace(0, len(sequence) - 1, per_sequence).astype(int):
+                if len(clouds) < args.count:
+                    clouds.append(sequence.load_points(int(index)))
+        angles = 2 * math.pi * np.arange(1, args.angles + 1) / (args.angles + 1)
+        return yaw_invariance(args.checkpoint, clouds, angles)
+
+    def report(result: dict[str, Any]) -> None:
         print(
             f'yaw invariance: mean cosine {result["mean_cosine"]:.4f} (min '
             f'{result["min_cosine"]:.4f}) over {result["submaps"]} submaps x '
             f'{result["angles"]} rotations; per angle {result["per_angle"]}'
         )
-    return 0
+
+    return tool.run_tool(measure, tool.print_result if args.json else report)
 
 
 if __name__ == '__main__':
