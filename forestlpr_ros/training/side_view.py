@@ -1,19 +1,22 @@
 """Turn on a checkpoint's side view and fit the projection that keeps its descriptor size.
 
-With ``model.side_view`` the descriptor is that of the whole BEV beside that of the BEV with
-its front and rear sectors blanked (see ModelConfig): twice the values, and a flat search
-over them twice as slow. The two parts are far from independent (one network reads nearly
-the same image twice), so a few axes hold almost all of them: this describes the training
-worlds with the side view on and keeps the ``--dim`` leading axes of their descriptors
-(``model.side_view_dim``; the right singular vectors of the rows as they are, not centred:
-the search compares inner products, and a mean taken off would change them). Only the
-projection is fitted; the network's weights stay as they are. Fit it last: a later head
-(training.spectrum_head) or whitening changes the parts it projects.
+With ``model.side_view`` the descriptor is that of the whole BEV beside that of its side
+sectors alone, the front and rear left out (see ModelConfig; ``--tokens``, the shipped
+form: pooled from the whole view's own tokens of the side sectors; else the blanked BEV
+through the network again): twice the values, and a flat search over them twice as slow.
+The two parts are far from independent (one network reads nearly the same image twice),
+so a few axes hold almost all of them: this describes the training worlds with the side
+view on and keeps the ``--dim`` leading axes of their descriptors (``model.side_view_dim``;
+the right singular vectors of the rows as they are, not centred: the search compares inner
+products, and a mean taken off would change them). Only the projection is fitted; the
+network's weights stay as they are. Fit it last: a later head (training.spectrum_head) or
+whitening changes the parts it projects.
 
     python -m forestlpr_ros.training.side_view \\
-        --checkpoint forestlpr_ros/weights/forestlpr_cpu.pt \\
+        --checkpoint results/train/spectrum_head/shipped.pt \\
         --dataset results/sim_data/train/venman_s101 ... \\
-        --cache-dir results/sim_data/.bev_cache --out results/train/side_view.pt
+        --cache-dir results/sim_data/.bev_cache --tokens --weight 0.35 \\
+        --out results/train/side_view.pt
 """
 
 from __future__ import annotations
