@@ -68,7 +68,7 @@ def side_view_checkpoint(
     (atomically); returns what was fitted (also in its metadata)."""
     import torch
 
-    from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
+    from forestlpr_ros.model.checkpoint import load_checkpoint
     from forestlpr_ros.training.heldout import cached_worlds, checkpoint_channels
     from forestlpr_ros.training.trainer import _describe_array, rebuilt
 
@@ -97,8 +97,6 @@ def side_view_checkpoint(
     with torch.no_grad():
         result.side_view_projection.copy_(torch.from_numpy(projection))
     fitted = {
-        'source': str(checkpoint),
-        'source_digest': loaded.weights_digest,
         'submaps': int(described.shape[0]),
         'worlds': len({s.env for s in sequences}),
         'weight': weight,
@@ -108,18 +106,12 @@ def side_view_checkpoint(
         'dim': dim,
         'kept': kept,
     }
-    metadata = dict(loaded.metadata)
-    metadata['side_view'] = fitted
-    save_checkpoint(out, result, dataclasses.replace(config, model=result_config), metadata)
-    return fitted
+    return tool.save_fit(out, loaded, checkpoint, result, result_config, 'side_view', fitted)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-    parser.add_argument('--checkpoint', required=True, metavar='FILE')
-    parser.add_argument('--dataset', action='append', required=True, metavar='DIR')
-    parser.add_argument('--cache-dir', required=True, metavar='DIR')
-    parser.add_argument('--out', required=True, metavar='FILE')
+    tool.add_fit_options(parser)
     parser.add_argument('--weight', type=float, default=0.5, help='model.side_view')
     parser.add_argument('--blank-deg', type=float, default=120.0, help='model.side_view_blank_deg')
     parser.add_argument(

@@ -364,7 +364,7 @@ def spectrum_head_checkpoint(
     go on for more steps in a later run; step 0's validation is then that head's."""
     import torch
 
-    from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
+    from forestlpr_ros.model.checkpoint import load_checkpoint
     from forestlpr_ros.training.data import load_cached_dataset
     from forestlpr_ros.training.heldout import cache_config, checkpoint_channels
     from forestlpr_ros.training.trainer import descriptor_metrics, rebuilt
@@ -439,8 +439,6 @@ def spectrum_head_checkpoint(
             result.spectrum_reduce_weight.copy_(fit['reduction'][0])
             result.spectrum_reduce_bias.copy_(fit['reduction'][1])
     fitted = {
-        'source': str(checkpoint),
-        'source_digest': loaded.weights_digest,
         'started_from_head': bool(start_from_head),
         'submaps': int(sum(len(s) for s in train_sequences)),
         'descriptors': int(len(train.pooled)),
@@ -451,10 +449,7 @@ def spectrum_head_checkpoint(
         'validation': fit['validation'],
         'curve': fit['curve'],
     }
-    metadata = dict(loaded.metadata)
-    metadata['spectrum_head'] = fitted
-    save_checkpoint(out, result, dataclasses.replace(config, model=head_config), metadata)
-    return fitted
+    return tool.save_fit(out, loaded, checkpoint, result, head_config, 'spectrum_head', fitted)
 
 
 def _fitted_head(model: Any, settings: HeadSettings) -> tuple[Any, Any, tuple[Any, Any] | None]:
@@ -481,11 +476,8 @@ def _fitted_head(model: Any, settings: HeadSettings) -> tuple[Any, Any, tuple[An
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-    parser.add_argument('--checkpoint', required=True, metavar='FILE')
-    parser.add_argument('--dataset', action='append', required=True, metavar='DIR')
+    tool.add_fit_options(parser)
     parser.add_argument('--val-dataset', action='append', required=True, metavar='DIR')
-    parser.add_argument('--cache-dir', required=True, metavar='DIR')
-    parser.add_argument('--out', required=True, metavar='FILE')
     for field in dataclasses.fields(HeadSettings):
         flag = '--' + field.name.replace('_', '-')
         if isinstance(field.default, bool):

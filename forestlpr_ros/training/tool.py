@@ -9,6 +9,7 @@ line with exit status 2 instead of a traceback.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections.abc import Callable
@@ -20,6 +21,29 @@ T = TypeVar('T')
 
 #: Exit status of a tool whose input was refused (argparse's own for bad options).
 REFUSED = 2
+
+
+def add_fit_options(parser: argparse.ArgumentParser) -> None:
+    """The options of a tool that fits part of a checkpoint on cached training worlds."""
+    parser.add_argument('--checkpoint', required=True, metavar='FILE')
+    parser.add_argument('--dataset', action='append', required=True, metavar='DIR')
+    parser.add_argument('--cache-dir', required=True, metavar='DIR')
+    parser.add_argument('--out', required=True, metavar='FILE')
+
+
+def save_fit(
+    out: Any, loaded: Any, source: Any, model: Any, model_config: Any, key: str, fit: dict
+) -> dict[str, Any]:
+    """Save ``model`` (its fitted buffers set) to ``out``, atomically, under the source
+    checkpoint's configuration with ``model_config`` and its metadata, with ``fit`` under
+    ``key`` after the source's path and weights digest; returns that record."""
+    from forestlpr_ros.model.checkpoint import save_checkpoint
+
+    record = {'source': str(source), 'source_digest': loaded.weights_digest, **fit}
+    metadata = {**loaded.metadata, key: record}
+    config = dataclasses.replace(loaded.config, model=model_config)
+    save_checkpoint(out, model, config, metadata)
+    return record
 
 
 def add_threads_option(parser: argparse.ArgumentParser) -> None:

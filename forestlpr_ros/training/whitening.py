@@ -163,7 +163,7 @@ def whitened_checkpoint(
         )
     import torch
 
-    from forestlpr_ros.model.checkpoint import load_checkpoint, save_checkpoint
+    from forestlpr_ros.model.checkpoint import load_checkpoint
     from forestlpr_ros.training.augment import random_moves
     from forestlpr_ros.training.heldout import cached_worlds, checkpoint_channels
     from forestlpr_ros.training.trainer import _describe_array, rebuilt
@@ -211,8 +211,6 @@ def whitened_checkpoint(
         result.whitening_mean.copy_(torch.from_numpy(mean).float())
         result.whitening_matrix.copy_(torch.from_numpy(matrix).float())
     fitted = {
-        'source': str(checkpoint),
-        'source_digest': loaded.weights_digest,
         'submaps': int(sum(len(d) for d in described)),
         'pairs': int(sum(pairs_per_world.values())),
         'worlds': len(pairs_per_world),
@@ -226,18 +224,12 @@ def whitened_checkpoint(
         'shift_m': shift_m,
         'shift_along': shift_along,
     }
-    metadata = dict(loaded.metadata)
-    metadata['whitening'] = fitted
-    save_checkpoint(out, result, dataclasses.replace(config, model=whitened_config), metadata)
-    return fitted
+    return tool.save_fit(out, loaded, checkpoint, result, whitened_config, 'whitening', fitted)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-    parser.add_argument('--checkpoint', required=True, metavar='FILE')
-    parser.add_argument('--dataset', action='append', required=True, metavar='DIR')
-    parser.add_argument('--cache-dir', required=True, metavar='DIR')
-    parser.add_argument('--out', required=True, metavar='FILE')
+    tool.add_fit_options(parser)
     parser.add_argument('--positive-m', type=float, default=3.0)
     parser.add_argument('--time-window-s', type=float, default=30.0)
     parser.add_argument('--shrinkage', type=float, default=0.1)
