@@ -496,6 +496,8 @@ class ForestLPR(nn.Module):
         else:
             self.interaction = None
         self.gem = GeM(config.gem_p)
+        # side_tokens() per (BEV size, device): a constant of the configuration
+        self._side_tokens: dict[tuple[int, str], torch.Tensor] = {}
         self.projection = nn.Linear(3 * token_dim, config.output_dim, bias=False)  # W_g
         self.ring_pooling: RingPooling | None = None
         if config.pooling == 'rings':
@@ -682,7 +684,16 @@ class ForestLPR(nn.Module):
         """``(Q, N)`` 1 / 0 per copy (heading copies and yaw phases, copy-major, as
         :meth:`_pooled_and_fused` makes them) and patch token: the tokens whose cells lie
         mostly outside the front and rear sectors of ``model.side_view_blank_deg``
-        (``model.side_view_tokens``), for a ``size`` x ``size`` BEV."""
+        (``model.side_view_tokens``), for a ``size`` x ``size`` BEV. Made once per size and
+        device (2 ms on one core, every call otherwise), as a normal tensor even under
+        ``inference_mode``."""
+        key = (int(size), str(device))
+        if key not in self._side_tokens:
+            with torch.inference_mode(False), torch.no_grad():
+                self._side_tokens[key] = self._side_token_mask(size, device)
+        return self._side_tokens[key]
+
+    def _side_token_mask(self, size: int, device: torch.device) -> torch.Tensor:
         mask = side_view_mask(size, self.config.side_view_blank_deg, device)[None, None]
         if self.config.heading_shifts:
             mask = self.heading_copies(mask)
